@@ -1,0 +1,121 @@
+"""The ``sfm`` command line.
+
+Subcommands
+-----------
+``sfm two-view MATCHES --camera CAMERAS_TXT [--camera2 CAMERAS_TXT] [--max-error PX] [--seed S]``
+    Relative orientation of a calibrated pair from correspondences; prints a JSON report.
+
+Bad input ends with a one-line message naming the file and the problem on stderr and exit
+code 2, never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+
+import numpy as np
+
+log = logging.getLogger("sfm")
+
+
+class InputError(Exception):
+    """Bad user input: the message names the file and the problem."""
+
+
+def read_matches(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """Correspondences ``x1 y1 x2 y2`` per line (``#`` comments) -> two ``(N, 2)`` pixel arrays."""
+    try:
+        lines = path.read_text().splitlines()
+    except OSError as exc:
+        raise InputError(f"{path}: cannot read ({exc.strerror or exc})") from None
+    except UnicodeDecodeError:
+        raise InputError(f"{path}: not a text file") from None
+    rows = []
+    for number, line in enumerate(lines, 1):
+        text = line.split("#", 1)[0].strip()
+        if not text:
+            continue
+        fields = text.replace(",", " ").split()
+        if len(fields) != 4:
+            raise InputError(f"{path}:{number}: expected 4 numbers 'x1 y1 x2 y2', got {len(fields)}")
+        try:
+            values = [float(v) for v in fields]
+        except ValueError:
+            raise InputError(f"{path}:{number}: not a number in {text!r}") from None
+        if not np.isfinite(values).all():
+            raise InputError(f"{path}:{number}: NaN or infinite coordinate")
+        rows.append(values)
+    if len(rows) < 5:
+        raise InputError(f"{path}: {len(rows)} correspondences, at least 5 are needed")
+    a = np.asarray(rows, dtype=np.float64)
+    return a[:, :2], a[:, 2:]
+
+
+def _first_camera(path: Path):
+    from sfm.geometry.camera import read_cameras_txt
+
+    if not path.is_file():
+        raise InputError(f"{path}: no such file")
+    try:
+        cameras = read_cameras_txt(path)
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(f"{path}: cannot read ({exc})") from None
+    except ValueError as exc:
+        raise InputError(str(exc)) from None
+    return cameras[min(cameras)]
+
+
+def cmd_two_view(args: argparse.Namespace) -> int:
+    from sfm.geometry.two_view import TwoViewOptions, estimate_two_view
+
+    x1, x2 = read_matches(args.matches)
+    cam1 = _first_camera(args.camera)
+    cam2 = _first_camera(args.camera2) if args.camera2 else cam1
+    try:
+        options = TwoViewOptions(max_error_px=args.max_error, seed=args.seed)
+    except ValueError as exc:
+        raise InputError(f"option {exc}") from None
+    result = estimate_two_view(x1, x2, cam1, cam2, options)
+    report = {"matches": str(args.matches), "correspondences": len(x1), **result.report()}
+    pose = result.cam2_from_cam1 if result.cam2_from_cam1 is not None else result.essential_pose
+    if pose is not None:
+        report["cam2_from_cam1"] = {"quaternion_wxyz": pose.quaternion.round(12).tolist(),
+                                    "translation": pose.translation.round(12).tolist()}
+    if result.rotation is not None:
+        from sfm.geometry.rigid import rotation_to_quaternion
+
+        report["rotation_wxyz"] = rotation_to_quaternion(result.rotation).round(12).tolist()
+    print(json.dumps(report))
+    return 0 if result.success else 1
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="sfm", description="Photogrammetric structure from motion after H. Mayer.")
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = parser.add_subparsers(dest="command", required=True)
+    tv = sub.add_parser("two-view", help="relative orientation of a calibrated pair from correspondences")
+    tv.add_argument("matches", type=Path, help="text file, one 'x1 y1 x2 y2' per line (pixels, top-left centre at 0)")
+    tv.add_argument("--camera", type=Path, required=True, help="COLMAP cameras.txt of image 1 (and 2)")
+    tv.add_argument("--camera2", type=Path, help="COLMAP cameras.txt of image 2 (default: --camera)")
+    tv.add_argument("--max-error", type=float, default=1.0, help="inlier threshold, pixels (default 1)")
+    tv.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    tv.set_defaults(func=cmd_two_view)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    try:
+        return args.func(args)
+    except InputError as exc:
+        print(f"sfm: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
