@@ -25,8 +25,9 @@ class MeanEstimator:
             return np.full(len(samples), self.exact + self.offset), np.arange(len(samples))
         return self.data[samples].mean(axis=1), np.arange(len(samples))
 
-    def residuals_sq(self, models):
-        return (np.asarray(models, dtype=float)[:, None] - self.data[None]) ** 2
+    def residuals_sq(self, models, subset=None):
+        data = self.data if subset is None else self.data[subset]
+        return (np.asarray(models, dtype=float)[:, None] - data[None]) ** 2
 
     def refine(self, model, inliers):
         self.refined += 1
@@ -98,3 +99,31 @@ def test_samples_have_no_repeats():
 def test_options_validated(field, value):
     with pytest.raises(ValueError, match=field):
         RansacOptions(**{field: value})
+
+
+def test_min_inliers_stops_hopeless_data_early():
+    data = np.linspace(0, 100, 40)  # nothing consistent: no model has more than 2 inliers
+    est = MeanEstimator(data)
+    opts = RansacOptions(max_error=0.01, confidence=0.99, min_inliers=20, max_trials=10_000, batch_size=1,
+                         local_optimization=False)
+    res = ransac(est, opts, np.random.default_rng(0))
+    assert not res.success
+    assert res.trials == required_trials(20, 40, 2, 0.99) < 10_000
+
+
+def test_trials_multiplier_scales_the_stopping_rule():
+    data = np.r_[np.zeros(60), np.linspace(5, 50, 40)]
+    opts = RansacOptions(max_error=0.5, confidence=0.99, min_trials=0, batch_size=1, local_optimization=False,
+                         trials_multiplier=3.0)
+    res = ransac(MeanEstimator(data, exact=0.0), opts, np.random.default_rng(0))
+    assert res.trials == 3 * required_trials(60, 100, 2, 0.99)
+
+
+def test_preemptive_scoring_keeps_the_right_model():
+    rng = np.random.default_rng(6)
+    data = np.r_[rng.normal(7.0, 0.05, 300), rng.uniform(-100, 100, 700)]
+    full = ransac(MeanEstimator(data), RansacOptions(max_error=0.2, max_trials=400), np.random.default_rng(1))
+    pre = ransac(MeanEstimator(data), RansacOptions(max_error=0.2, max_trials=400, preemptive_points=100,
+                                                    preemptive_keep=2), np.random.default_rng(1))
+    assert abs(full.model - 7.0) < 0.02 and abs(pre.model - 7.0) < 0.02
+    assert abs(pre.num_inliers - full.num_inliers) <= 3

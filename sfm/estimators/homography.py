@@ -131,8 +131,10 @@ class HomographyEstimator:
         ok = np.isfinite(H).all(axis=(1, 2)) & (np.abs(np.linalg.det(H)) > 1e-12)
         return H[ok], np.flatnonzero(ok)
 
-    def residuals_sq(self, models: np.ndarray) -> np.ndarray:
-        return homography_sampson_sq(np.asarray(models), self.x1, self.x2)
+    def residuals_sq(self, models: np.ndarray, subset: np.ndarray | None = None) -> np.ndarray:
+        if subset is None:
+            return homography_sampson_sq(np.asarray(models), self.x1, self.x2)
+        return homography_sampson_sq(np.asarray(models), self.x1[subset], self.x2[subset])
 
     def refine(self, model: np.ndarray, inliers: np.ndarray) -> np.ndarray | None:
         H = homography_dlt(self.x1[inliers], self.x2[inliers], self.T1, self.T2)

@@ -31,9 +31,19 @@ class RansacOptions:
     max_error : inlier threshold on the residual, in the estimator's units (pixels for ours)
     confidence : probability of having drawn one all-inlier sample before stopping, in (0, 1)
     min_trials, max_trials : bounds on the number of minimal samples
-    batch_size : minimal samples solved together in one batch
+    batch_size : at most this many minimal samples are solved together; batches start at
+        ``min_trials`` (at least 1) and double, so easy problems stop after few samples
     local_optimization : refine every new best model on its inliers
     lo_max_rounds : refine / re-select inliers at most this often per local optimisation
+    trials_multiplier : draw this many times the samples the stopping rule asks for: an
+        all-inlier sample of noisy data can still give a model far from the best one, and a
+        few of them make finding the best one likely (COLMAP uses 3)
+    min_inliers : a model needs this many inliers to count as a success; the stopping rule
+        assumes at least this many inliers, so hopeless data stop early instead of running
+        to ``max_trials``
+    preemptive_points : with more data than twice this, the models of a batch are first
+        scored on a fixed random subset of this many data (0: off) ...
+    preemptive_keep : ... and only this many of the best on the subset are scored on all data
     """
 
     max_error: float = 1.0
@@ -43,6 +53,10 @@ class RansacOptions:
     batch_size: int = 32
     local_optimization: bool = True
     lo_max_rounds: int = 4
+    trials_multiplier: float = 1.0
+    min_inliers: int = 0
+    preemptive_points: int = 0
+    preemptive_keep: int = 4
 
     def __post_init__(self) -> None:
         positive("max_error", self.max_error)
@@ -55,6 +69,14 @@ class RansacOptions:
             raise ValueError(f"batch_size: must be >= 1, got {self.batch_size}")
         if int(self.lo_max_rounds) < 1:
             raise ValueError(f"lo_max_rounds: must be >= 1, got {self.lo_max_rounds}")
+        if not float(self.trials_multiplier) >= 1.0:
+            raise ValueError(f"trials_multiplier: must be >= 1, got {self.trials_multiplier}")
+        if int(self.min_inliers) < 0:
+            raise ValueError(f"min_inliers: must be >= 0, got {self.min_inliers}")
+        if int(self.preemptive_points) < 0:
+            raise ValueError(f"preemptive_points: must be >= 0, got {self.preemptive_points}")
+        if int(self.preemptive_keep) < 1:
+            raise ValueError(f"preemptive_keep: must be >= 1, got {self.preemptive_keep}")
 
 
 class Estimator(Protocol):
@@ -70,8 +92,9 @@ class Estimator(Protocol):
         ``(M,)`` index of the sample each comes from (``M`` may be 0).
         """
 
-    def residuals_sq(self, models: Any) -> np.ndarray:
-        """Squared residuals ``(M, num_data)`` of stacked models on all data."""
+    def residuals_sq(self, models: Any, subset: np.ndarray | None = None) -> np.ndarray:
+        """Squared residuals ``(M, num_data)`` of stacked models on all data, or
+        ``(M, len(subset))`` on the data of the index array ``subset``."""
 
     def refine(self, model: Any, inliers: np.ndarray) -> Any | None:
         """A model refined on the data where ``inliers : (num_data,)`` is True, or None."""
@@ -168,13 +191,19 @@ def ransac(estimator: Estimator, options: RansacOptions, rng: np.random.Generato
     def score_of(r2: np.ndarray) -> np.ndarray:
         return np.minimum(r2, thr2).sum(axis=-1)
 
+    preempt = int(options.preemptive_points)
+    subset = np.sort(rng.choice(n, preempt, replace=False)) if 0 < 2 * preempt < n else None
+
     while trials < options.max_trials and (trials < options.min_trials or trials < needed):
         remaining = min(options.max_trials, max(options.min_trials, needed)) - trials
-        count = int(max(1, min(options.batch_size, remaining)))
+        count = int(max(1, min(options.batch_size, remaining, max(options.min_trials, trials))))
         models, _ = estimator.estimate(draw_samples(rng, n, m, count))
         trials += count
         if len(models) == 0:
             continue
+        if subset is not None and len(models) > options.preemptive_keep:
+            keep = np.argsort(score_of(estimator.residuals_sq(models, subset)), kind="stable")
+            models = models[np.sort(keep[: options.preemptive_keep])]
         r2 = estimator.residuals_sq(models)
         scores = score_of(r2)
         j = int(np.argmin(scores))
@@ -195,13 +224,14 @@ def ransac(estimator: Estimator, options: RansacOptions, rng: np.random.Generato
                 if not s_ref < best_score * (1.0 - 1e-9):
                     break
                 best_model, best_score, best_r2 = refined, s_ref, r2_ref
-        needed = required_trials(int((best_r2 < thr2).sum()), n, m, options.confidence)
+        k_best = max(int((best_r2 < thr2).sum()), int(options.min_inliers))
+        needed = options.trials_multiplier * required_trials(k_best, n, m, options.confidence)
 
     if best_model is None:
         return RansacResult(False, None, np.zeros(n, bool), 0, trials, math.inf, lo_runs,
                             time.perf_counter() - t_start, "no minimal sample gave a model")
     inliers = best_r2 < thr2
     k = int(inliers.sum())
-    ok = k >= m
+    ok = k >= max(m, int(options.min_inliers))
     return RansacResult(ok, best_model, inliers, k, trials, best_score, lo_runs, time.perf_counter() - t_start,
                         "" if ok else f"best model has only {k} inliers", best_r2)

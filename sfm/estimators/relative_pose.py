@@ -14,35 +14,69 @@ import numpy as np
 
 from sfm.estimators.five_point import five_point
 from sfm.geometry.essential import homogeneous, pose_from_essential, sampson_error
-from sfm.geometry.rigid import Rigid3, skew, so3_exp
+from sfm.geometry.rigid import Rigid3, skew
 
-_GENERATORS = skew(np.eye(3))  # (3, 3, 3): [e_k]_x
+def _skew(v: np.ndarray) -> np.ndarray:
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def _rodrigues(w: np.ndarray) -> np.ndarray:
+    """Rotation of one axis-angle vector (the scalar path of :func:`so3_exp`, for the LM loop)."""
+    theta2 = float(w @ w)
+    K = _skew(w)
+    if theta2 < 1e-12:
+        return np.eye(3) + K + 0.5 * (K @ K)
+    theta = np.sqrt(theta2)
+    return np.eye(3) + (np.sin(theta) / theta) * K + ((1.0 - np.cos(theta)) / theta2) * (K @ K)
 
 
 def tangent_basis(t: np.ndarray) -> np.ndarray:
     """(3, 2) orthonormal basis of the plane orthogonal to the unit vector ``t : (3,)``."""
     t = np.asarray(t, dtype=np.float64)
-    a = np.eye(3)[int(np.argmin(np.abs(t)))]
-    b1 = np.cross(t, a)
-    b1 /= np.linalg.norm(b1)
-    return np.stack([b1, np.cross(t, b1)], axis=1)
+    a = np.zeros(3)
+    a[int(np.argmin(np.abs(t)))] = 1.0
+    b1 = _skew(t) @ a
+    b1 /= np.sqrt(b1 @ b1)
+    return np.column_stack([b1, _skew(t) @ b1])
+
+
+def _retract(R: np.ndarray, t: np.ndarray, delta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    t_new = t + tangent_basis(t) @ delta[3:5]
+    return _rodrigues(delta[:3]) @ R, t_new / np.sqrt(t_new @ t_new)
 
 
 def retract(pose: Rigid3, delta: np.ndarray) -> Rigid3:
     """Apply the increment ``delta = (dw (3), dt (2))`` to a pose with unit translation."""
     t = pose.translation / np.linalg.norm(pose.translation)
-    t_new = t + tangent_basis(t) @ delta[3:5]
-    return Rigid3(so3_exp(delta[:3]) @ pose.rotation, t_new / np.linalg.norm(t_new))
+    return Rigid3(*_retract(pose.rotation, t, np.asarray(delta, dtype=np.float64)))
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise cross products of ``(..., 3)`` arrays (cheaper than np.cross for small stacks)."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
 
 
 def sampson_residuals_and_jacobian(pose: Rigid3, x1: np.ndarray, x2: np.ndarray, focal1=1.0, focal2=1.0
                                    ) -> tuple[np.ndarray, np.ndarray]:
     """Signed Sampson errors and their derivatives w.r.t. the increment of :func:`retract`.
 
+    With ``y = R h1``, ``u = t x h2`` and ``r_c`` the columns of ``R``: ``E h1 = t x y`` and
+    ``(E^T h2)_c = -r_c . u``. The rotation increment ``dw_k`` changes ``E`` by
+    ``[t]x [e_k]x R`` and the translation increment ``dt_j`` by ``[b_j]x R``; by triple
+    products the changes are
+
+    - numerator ``h2^T E h1``: ``(y x (h2 x t))_k`` and ``b_j . (y x h2)``,
+    - ``(E h1)_c``: ``delta_kc (t . y) - t_k y_c`` and ``(b_j x y)_c``,
+    - ``(E^T h2)_c``: ``(u x r_c)_k`` and ``-b_j . (h2 x r_c)``,
+
+    so everything is a few (N, 3) products.
+
     Parameters
     ----------
     pose : cam2_from_cam1 with unit translation
-    x1, x2 : (N, 2) normalized coordinates
+    x1, x2 : (N, 2) normalized coordinates (or (N, 3) homogeneous with last coordinate 1)
     focal1, focal2 : scalar or (2,) focal lengths in pixels (errors come out in pixels)
 
     Returns
@@ -50,28 +84,55 @@ def sampson_residuals_and_jacobian(pose: Rigid3, x1: np.ndarray, x2: np.ndarray,
     r : (N,) residuals in pixels
     J : (N, 5) d r / d (dw, dt)
     """
-    R = pose.rotation
-    t = pose.translation / np.linalg.norm(pose.translation)
-    E = skew(t) @ R
-    B = tangent_basis(t)
-    # dE / d parameter: [t]x [e_k]x R for the rotation, [b_j]x R for the translation
-    G = np.concatenate([skew(t) @ _GENERATORS @ R, skew(B.T) @ R], axis=0)  # (5, 3, 3)
-    h1, h2 = homogeneous(x1), homogeneous(x2)
+    h1 = x1 if x1.shape[-1] == 3 else homogeneous(x1)
+    h2 = x2 if x2.shape[-1] == 3 else homogeneous(x2)
     w2 = 1.0 / np.broadcast_to(np.asarray(focal2, dtype=np.float64), (2,)) ** 2
     w1 = 1.0 / np.broadcast_to(np.asarray(focal1, dtype=np.float64), (2,)) ** 2
-    Ex1 = h1 @ E.T  # (N, 3)
-    Etx2 = h2 @ E
-    num = np.sum(h2 * Ex1, axis=1)
-    den = Ex1[:, 0] ** 2 * w2[0] + Ex1[:, 1] ** 2 * w2[1] + Etx2[:, 0] ** 2 * w1[0] + Etx2[:, 1] ** 2 * w1[1]
-    den = np.maximum(den, 1e-300)
-    Gx1 = h1 @ np.swapaxes(G, 1, 2)  # (5, N, 3): G_k h1
-    Gtx2 = h2 @ G  # (5, N, 3): G_k^T h2
-    dnum = np.sum(h2[None] * Gx1, axis=2)  # (5, N)
-    dden = 2.0 * (Ex1[None, :, 0] * Gx1[:, :, 0] * w2[0] + Ex1[None, :, 1] * Gx1[:, :, 1] * w2[1]
-                  + Etx2[None, :, 0] * Gtx2[:, :, 0] * w1[0] + Etx2[None, :, 1] * Gtx2[:, :, 1] * w1[1])
+    return _sampson(pose.rotation, pose.translation / np.linalg.norm(pose.translation), h1, h2, w1, w2)
+
+
+def _sampson(R: np.ndarray, t: np.ndarray, h1: np.ndarray, h2: np.ndarray, w1: np.ndarray, w2: np.ndarray
+             ) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`sampson_residuals_and_jacobian` on arrays: homogeneous points, weights ``1 / f^2``."""
+    t0, t1, t2 = t
+    B = tangent_basis(t)  # (3, 2)
+    # column arrays: one vectorized operation per term
+    y0, y1, y2 = (h1 @ R.T).T
+    a0, a1 = h2[:, 0], h2[:, 1]
+    u0, u1, u2 = t1 - t2 * a1, t2 * a0 - t0, t0 * a1 - t1 * a0  # u = t x h2
+    ex0, ex1, ex2 = t1 * y2 - t2 * y1, t2 * y0 - t0 * y2, t0 * y1 - t1 * y0  # E h1 = t x y
+    num = a0 * ex0 + a1 * ex1 + ex2
+    et0 = -(R[0, 0] * u0 + R[1, 0] * u1 + R[2, 0] * u2)  # (E^T h2)_0 = -r_0 . u
+    et1 = -(R[0, 1] * u0 + R[1, 1] * u1 + R[2, 1] * u2)
+    den = np.maximum(w2[0] * ex0**2 + w2[1] * ex1**2 + w1[0] * et0**2 + w1[1] * et1**2, 1e-300)
+    n = len(y0)
+    # d num: rotation -(y x u), translation B^T (y x h2)
+    dnum = np.empty((n, 5))
+    dnum[:, 0] = -(y1 * u2 - y2 * u1)
+    dnum[:, 1] = -(y2 * u0 - y0 * u2)
+    dnum[:, 2] = -(y0 * u1 - y1 * u0)
+    yh = np.stack([y1 - y2 * a1, y2 * a0 - y0, y0 * a1 - y1 * a0], axis=1)
+    dnum[:, 3:] = yh @ B
+    ty = t0 * y0 + t1 * y1 + t2 * y2
+    # d (E h1)_c: rotation delta_kc (t . y) - t_k y_c, translation (b_j x y)_c
+    dex0 = np.empty((n, 5))
+    dex0[:, :3] = -np.outer(y0, t)
+    dex0[:, 0] += ty
+    dex0[:, 3:] = np.outer(y2, B[1]) - np.outer(y1, B[2])
+    dex1 = np.empty((n, 5))
+    dex1[:, :3] = -np.outer(y1, t)
+    dex1[:, 1] += ty
+    dex1[:, 3:] = np.outer(y0, B[2]) - np.outer(y2, B[0])
+    # d (E^T h2)_c: rotation (u x r_c)_k, translation -b_j . (h2 x r_c)
+    uu = np.stack([u0, u1, u2], axis=1)
+    hh = h2
+    det0 = np.concatenate([uu @ _skew(R[:, 0]), -(hh @ _skew(R[:, 0])) @ B], axis=1)
+    det1 = np.concatenate([uu @ _skew(R[:, 1]), -(hh @ _skew(R[:, 1])) @ B], axis=1)
+    dden = 2.0 * ((w2[0] * ex0)[:, None] * dex0 + (w2[1] * ex1)[:, None] * dex1
+                  + (w1[0] * et0)[:, None] * det0 + (w1[1] * et1)[:, None] * det1)
     sq = np.sqrt(den)
     r = num / sq
-    J = (dnum / sq - 0.5 * num * dden / (den * sq)).T
+    J = dnum / sq[:, None] - (0.5 * num / (den * sq))[:, None] * dden
     return r, J
 
 
@@ -98,7 +159,8 @@ def refine_relative_pose(pose: Rigid3, x1: np.ndarray, x2: np.ndarray, focal1=1.
     loss_scale : if given, a Cauchy loss ``s^2 log(1 + r^2 / s^2)`` with this scale in pixels
         (iteratively reweighted); otherwise least squares
     max_iterations : LM iterations
-    tolerance : stop when the relative decrease of the cost is below this
+    tolerance : stop when the relative decrease of the cost is below this, or the step is
+        below ``tolerance`` (radians and unit-sphere units)
 
     Returns
     -------
@@ -110,8 +172,11 @@ def refine_relative_pose(pose: Rigid3, x1: np.ndarray, x2: np.ndarray, focal1=1.
         s2 = loss_scale**2
         return 0.5 * s2 * float(np.log1p(r * r / s2).sum())
 
-    pose = Rigid3(pose.rotation, pose.translation / np.linalg.norm(pose.translation))
-    r, J = sampson_residuals_and_jacobian(pose, x1, x2, focal1, focal2)
+    R, t = pose.rotation, pose.translation / np.linalg.norm(pose.translation)
+    h1, h2 = homogeneous(x1), homogeneous(x2)
+    w1 = 1.0 / np.broadcast_to(np.asarray(focal1, dtype=np.float64), (2,)) ** 2
+    w2 = 1.0 / np.broadcast_to(np.asarray(focal2, dtype=np.float64), (2,)) ** 2
+    r, J = _sampson(R, t, h1, h2, w1, w2)
     cost = initial = cost_of(r)
     lam = 1e-4
     it = 0
@@ -128,19 +193,20 @@ def refine_relative_pose(pose: Rigid3, x1: np.ndarray, x2: np.ndarray, focal1=1.
             except np.linalg.LinAlgError:
                 lam *= 10.0
                 continue
-            cand = retract(pose, step)
-            r_c, J_c = sampson_residuals_and_jacobian(cand, x1, x2, focal1, focal2)
+            R_c, t_c = _retract(R, t, step)
+            r_c, J_c = _sampson(R_c, t_c, h1, h2, w1, w2)
             c = cost_of(r_c)
             if c < cost:
                 improved = True
                 decrease = (cost - c) / max(cost, 1e-300)
-                pose, r, J, cost = cand, r_c, J_c, c
+                R, t, r, J, cost = R_c, t_c, r_c, J_c, c
+                decrease = min(decrease, float(np.abs(step).max()))
                 lam = max(lam / 10.0, 1e-12)
                 break
             lam *= 10.0
         if not improved or decrease < tolerance:
             break
-    return RefineResult(pose, cost, initial, it)
+    return RefineResult(Rigid3(R, t), cost, initial, it)
 
 
 class EssentialEstimator:
@@ -167,27 +233,44 @@ class EssentialEstimator:
         self.focal1, self.focal2 = focal1, focal2
 
     def estimate(self, samples: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        return five_point(self.x1[samples], self.x2[samples])
+        # no root polishing: the local optimisation refines every model that matters
+        return five_point(self.x1[samples], self.x2[samples], polish=False)
 
-    def residuals_sq(self, models: np.ndarray) -> np.ndarray:
+    def residuals_sq(self, models: np.ndarray, subset: np.ndarray | None = None) -> np.ndarray:
         E = np.asarray(models)
         M = len(E)
+        h1, h2 = (self.h1, self.h2) if subset is None else (self.h1[subset], self.h2[subset])
         # one matrix product each for E x1 and E^T x2 over all models
-        Ex1 = (E.reshape(3 * M, 3) @ self.h1.T).reshape(M, 3, -1)
-        Etx2 = (np.swapaxes(E, 1, 2).reshape(3 * M, 3) @ self.h2.T).reshape(M, 3, -1)
-        num = Ex1[:, 0] * self.h2[:, 0] + Ex1[:, 1] * self.h2[:, 1] + Ex1[:, 2]  # h2 = (x, y, 1)
+        Ex1 = (E.reshape(3 * M, 3) @ h1.T).reshape(M, 3, -1)
+        Etx2 = (np.swapaxes(E, 1, 2).reshape(3 * M, 3) @ h2.T).reshape(M, 3, -1)
+        num = Ex1[:, 0] * h2[:, 0] + Ex1[:, 1] * h2[:, 1] + Ex1[:, 2]  # h2 = (x, y, 1)
         den = (Ex1[:, 0] ** 2 * self.w2[0] + Ex1[:, 1] ** 2 * self.w2[1]
                + Etx2[:, 0] ** 2 * self.w1[0] + Etx2[:, 1] ** 2 * self.w1[1])
         return num * num / np.maximum(den, 1e-300)
 
+    #: the cheirality vote uses at most this many inliers (spread over the set)
+    max_cheirality_points = 200
+    #: the local optimisation refines on at most this many inliers (spread over the set); it
+    #: only has to lift a model to the inlier set for scoring, the final refinement uses all
+    max_lo_points = 300
+
+    @staticmethod
+    def _spread(mask: np.ndarray, at_most: int) -> np.ndarray:
+        idx = np.flatnonzero(mask)
+        if len(idx) > at_most:
+            idx = idx[np.linspace(0, len(idx) - 1, at_most).astype(int)]
+        return idx
+
     def pose(self, E: np.ndarray, inliers: np.ndarray) -> Rigid3:
-        """The pose of ``E`` chosen by the cheirality test on the inliers."""
-        return pose_from_essential(E, self.x1[inliers], self.x2[inliers])[0]
+        """The pose of ``E`` chosen by the cheirality test on (up to 200 of) the inliers."""
+        idx = self._spread(inliers, self.max_cheirality_points)
+        return pose_from_essential(E, self.x1[idx], self.x2[idx])[0]
 
     def refine(self, model: np.ndarray, inliers: np.ndarray) -> np.ndarray | None:
         pose = self.pose(model, inliers)
-        res = refine_relative_pose(pose, self.x1[inliers], self.x2[inliers], self.focal1, self.focal2,
-                                   max_iterations=10)
+        idx = self._spread(inliers, self.max_lo_points)
+        res = refine_relative_pose(pose, self.x1[idx], self.x2[idx], self.focal1, self.focal2,
+                                   max_iterations=4, tolerance=1e-5)
         E = skew(res.pose.translation) @ res.pose.rotation
         return E / np.linalg.norm(E)
 

@@ -19,7 +19,7 @@ import numpy as np
 
 from sfm.conventions import make_rng
 from sfm.estimators.gric import MODEL_DIMENSIONS, gric
-from sfm.estimators.homography import HomographyEstimator, homography_sampson_sq
+from sfm.estimators.homography import HomographyEstimator, homography_dlt, homography_sampson_sq
 from sfm.estimators.ransac import RansacOptions, ransac
 from sfm.estimators.relative_pose import EssentialEstimator, refine_relative_pose
 from sfm.geometry.camera import Camera
@@ -39,9 +39,18 @@ class TwoViewOptions:
     max_error_px : RANSAC inlier threshold on the Sampson error, pixels
     confidence : RANSAC confidence of having drawn one all-inlier sample
     max_trials : at most this many minimal samples for the essential matrix
+    trials_multiplier : RANSAC draws this many times the samples its stopping rule asks for
+        (see :class:`sfm.estimators.ransac.RansacOptions`)
+    preemptive_points : RANSAC ranks each batch's essential matrices on this many random
+        correspondences and scores only the best few on all (0: score all on all)
     homography_max_trials : at most this many minimal samples for the homography; it is
         searched among the essential-matrix inliers, where a dominant plane or a rotation
-        shows as a high inlier ratio
+        shows as a high inlier ratio. GRIC prefers H only when it explains most of those
+        (with the defaults, roughly 85 % or more: each E-inlier off the plane costs H a capped
+        4 against about 1 for E), and at an inlier ratio of 0.6 already 50 samples miss an
+        all-inlier one with a chance of 0.1 %
+    homography_max_points : the homography is searched on at most this many of those inliers
+        (spread evenly over them), then refined and scored on all
     min_inliers : fewer essential-matrix inliers than this is a failure
     noise_px : noise standard deviation for GRIC, pixels (e.g. from the matches' covariances);
         ``None`` estimates it robustly from the essential-matrix inliers: from the Sampson
@@ -53,34 +62,50 @@ class TwoViewOptions:
     min_noise_px : lower bound of the estimated noise, pixels
     homography_noise_ratio : see ``noise_px``
     gric_lambda3 : GRIC's robust cap factor (Torr: 2)
-    refine_loss_scale_px : Cauchy scale of the final pose refinement on the inliers, pixels
+    refine_window : the final pose refinement uses the correspondences within this many times
+        ``max_error_px``, so that their influence fades smoothly instead of being cut at the
+        threshold ...
+    refine_loss_scale : ... under a Cauchy loss with scale this times ``max_error_px`` (about
+        the matches' noise for a threshold of 2 to 3 sigma)
+    refine_tolerance : relative cost decrease (or step) at which the final refinement stops
     seed : used when no generator is passed
     """
 
     max_error_px: float = 1.0
     confidence: float = 0.999
     max_trials: int = 10000
-    homography_max_trials: int = 500
+    trials_multiplier: float = 3.0
+    preemptive_points: int = 200
+    homography_max_trials: int = 50
+    homography_max_points: int = 200
     min_inliers: int = 15
     noise_px: float | None = None
     min_noise_px: float = 0.01
     homography_noise_ratio: float = 1.5
     gric_lambda3: float = 2.0
-    refine_loss_scale_px: float = 1.0
+    refine_window: float = 3.0
+    refine_loss_scale: float = 0.5
+    refine_tolerance: float = 1e-6
     seed: int = 0
 
     def __post_init__(self) -> None:
         positive("max_error_px", self.max_error_px)
         in_range("confidence", self.confidence, 0.0, 1.0, lo_open=True, hi_open=True)
-        for name in ("max_trials", "homography_max_trials", "min_inliers"):
+        if int(self.preemptive_points) < 0:
+            raise ValueError(f"preemptive_points: must be >= 0, got {self.preemptive_points}")
+        for name in ("max_trials", "homography_max_trials", "homography_max_points", "min_inliers"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name}: must be >= 1, got {getattr(self, name)}")
         if self.noise_px is not None:
             positive("noise_px", self.noise_px)
         positive("min_noise_px", self.min_noise_px)
+        if not float(self.trials_multiplier) >= 1.0:
+            raise ValueError(f"trials_multiplier: must be >= 1, got {self.trials_multiplier}")
         positive("homography_noise_ratio", self.homography_noise_ratio)
         positive("gric_lambda3", self.gric_lambda3)
-        positive("refine_loss_scale_px", self.refine_loss_scale_px)
+        positive("refine_window", self.refine_window)
+        positive("refine_loss_scale", self.refine_loss_scale)
+        positive("refine_tolerance", self.refine_tolerance)
 
 
 @dataclass
@@ -187,7 +212,8 @@ def estimate_two_view(x1: np.ndarray, x2: np.ndarray, camera1: Camera, camera2: 
     # --- essential matrix -------------------------------------------------------------
     est = EssentialEstimator(xn1[idx], xn2[idx], f1, f2)
     ropt = RansacOptions(max_error=options.max_error_px, confidence=options.confidence,
-                         max_trials=options.max_trials)
+                         max_trials=options.max_trials, trials_multiplier=options.trials_multiplier,
+                         min_inliers=options.min_inliers, preemptive_points=options.preemptive_points)
     res_e = ransac(est, ropt, rng)
     if not res_e.success or res_e.num_inliers < options.min_inliers:
         fail.message = f"essential matrix: {res_e.message or f'only {res_e.num_inliers} inliers'}"
@@ -196,12 +222,16 @@ def estimate_two_view(x1: np.ndarray, x2: np.ndarray, camera1: Camera, camera2: 
         return fail
     inl = res_e.inlier_mask
     pose = est.pose(res_e.model, inl)
-    # final refinement: Cauchy loss on the inliers, then inliers re-selected once
+    # final refinement: Cauchy loss on the correspondences within the refinement window, then
+    # once more on those of the refined pose
+    r_e = sampson_error(essential_from_pose(pose), est.x1, est.x2, f1, f2)
     for _ in range(2):
-        pose = refine_relative_pose(pose, est.x1[inl], est.x2[inl], f1, f2,
-                                    loss_scale=options.refine_loss_scale_px).pose
+        near = np.abs(r_e) < options.refine_window * options.max_error_px
+        pose = refine_relative_pose(pose, est.x1[near], est.x2[near], f1, f2,
+                                    loss_scale=options.refine_loss_scale * options.max_error_px,
+                                    tolerance=options.refine_tolerance, max_iterations=30).pose
         r_e = sampson_error(essential_from_pose(pose), est.x1, est.x2, f1, f2)
-        inl = np.abs(r_e) < options.max_error_px
+    inl = np.abs(r_e) < options.max_error_px
     E = essential_from_pose(pose)
     e2_E = r_e * r_e
 
@@ -209,11 +239,20 @@ def estimate_two_view(x1: np.ndarray, x2: np.ndarray, camera1: Camera, camera2: 
     p1 = homogeneous(est.x1) @ camera1.K.T
     p2 = homogeneous(est.x2) @ camera2.K.T
     p1, p2 = p1[:, :2], p2[:, :2]
-    h_est = HomographyEstimator(p1[inl], p2[inl])
+    sub = np.flatnonzero(inl)
+    if len(sub) > options.homography_max_points:
+        sub = sub[np.linspace(0, len(sub) - 1, options.homography_max_points).astype(int)]
+    h_est = HomographyEstimator(p1[sub], p2[sub])
     hopt = RansacOptions(max_error=options.max_error_px, confidence=options.confidence,
                          max_trials=options.homography_max_trials)
     res_h = ransac(h_est, hopt, rng)
-    H = res_h.model if res_h.success else None
+    H = None
+    if res_h.success:  # refined on all essential-matrix inliers it explains
+        on_h = inl & (homography_sampson_sq(res_h.model, p1, p2) < options.max_error_px**2)
+        H = res_h.model
+        if on_h.sum() >= 4:
+            H_all = homography_dlt(p1[on_h], p2[on_h], h_est.T1, h_est.T2)
+            H = H_all if np.isfinite(H_all).all() else H
 
     # --- GRIC, over the correspondences the essential matrix accepts --------------------
     # Gross outliers fit no model; counted in, their capped cost 2 (r - d) weighs against the
