@@ -55,7 +55,8 @@ Metrics, per set and method:
 - ``frac_under_5deg``: fraction of pairs with both errors below 5 deg.
 - ``inliers_median``: median number of inliers of the returned model, over the pairs with a pose
   (RANSAC inliers for opencv and pycolmap); ``corr_median``: median correspondences per pair.
-- ``ms_per_pair``: *mean* wall time (``time.perf_counter``) of the estimation call alone, per pair,
+- ``ms_per_pair``: *mean* wall time (``time.perf_counter``) of the estimation call alone, per pair
+  (each method in its own loop over the pairs, after one untimed warm-up call),
   including the small per-call conversions (pycolmap camera, point shift), not SIFT;
   ``ms_per_pair_median``: the median of the same times (RANSAC run times have long tails).
 
@@ -233,11 +234,21 @@ class Tally:
 
 
 def evaluate(set_name: str, problems: list[Problem], methods: list[str]) -> list[dict]:
-    """Run every method on every problem (pair ``k`` seeded with ``k``); one summary per method."""
+    """Run every method on every problem (pair ``k`` seeded with ``k``); one summary per method.
+
+    Each method runs over all pairs in its own loop, after one untimed warm-up call (imports,
+    caches), so that no method's timing includes another's aftermath (thread pools winding down).
+    """
     tallies = {m: Tally() for m in methods}
-    for k, problem in enumerate(tqdm(problems, desc=f"{set_name} pairs", file=sys.stderr, leave=False)):
-        for method in methods:
-            tally = tallies[method]
+    for method in methods:
+        tally = tallies[method]
+        if problems:
+            try:
+                p = problems[0]
+                RUNNERS[method](p.x1, p.x2, p.camera, p.threshold, make_rng(0))
+            except Exception:  # reported by the timed call below
+                pass
+        for k, problem in enumerate(tqdm(problems, desc=f"{set_name} {method}", file=sys.stderr, leave=False)):
             start = time.perf_counter()
             try:
                 estimate = RUNNERS[method](problem.x1, problem.x2, problem.camera, problem.threshold, make_rng(k))

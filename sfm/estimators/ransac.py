@@ -52,7 +52,7 @@ class RansacOptions:
     max_trials: int = 10000
     batch_size: int = 32
     local_optimization: bool = True
-    lo_max_rounds: int = 4
+    lo_max_rounds: int = 2
     trials_multiplier: float = 1.0
     min_inliers: int = 0
     preemptive_points: int = 0

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from sfm.estimators.five_point import five_point
-from sfm.geometry.essential import homogeneous, pose_from_essential, sampson_error
+from sfm.geometry.essential import homogeneous, pose_candidates, pose_from_essential, sampson_error
 from sfm.geometry.rigid import Rigid3, skew
 
 def _skew(v: np.ndarray) -> np.ndarray:
@@ -93,43 +93,38 @@ def sampson_residuals_and_jacobian(pose: Rigid3, x1: np.ndarray, x2: np.ndarray,
 
 def _sampson(R: np.ndarray, t: np.ndarray, h1: np.ndarray, h2: np.ndarray, w1: np.ndarray, w2: np.ndarray
              ) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`sampson_residuals_and_jacobian` on arrays: homogeneous points, weights ``1 / f^2``."""
-    t0, t1, t2 = t
+    """:func:`sampson_residuals_and_jacobian` on arrays: homogeneous points, weights ``1 / f^2``.
+
+    All derivative columns of ``(E h1)_c`` and ``(E^T h2)_c`` come from one product of the
+    stacked per-point vectors ``[y, u, h2]`` with a fixed (9, 20) matrix.
+    """
     B = tangent_basis(t)  # (3, 2)
-    # column arrays: one vectorized operation per term
-    y0, y1, y2 = (h1 @ R.T).T
-    a0, a1 = h2[:, 0], h2[:, 1]
-    u0, u1, u2 = t1 - t2 * a1, t2 * a0 - t0, t0 * a1 - t1 * a0  # u = t x h2
-    ex0, ex1, ex2 = t1 * y2 - t2 * y1, t2 * y0 - t0 * y2, t0 * y1 - t1 * y0  # E h1 = t x y
-    num = a0 * ex0 + a1 * ex1 + ex2
-    et0 = -(R[0, 0] * u0 + R[1, 0] * u1 + R[2, 0] * u2)  # (E^T h2)_0 = -r_0 . u
-    et1 = -(R[0, 1] * u0 + R[1, 1] * u1 + R[2, 1] * u2)
-    den = np.maximum(w2[0] * ex0**2 + w2[1] * ex1**2 + w1[0] * et0**2 + w1[1] * et1**2, 1e-300)
-    n = len(y0)
-    # d num: rotation -(y x u), translation B^T (y x h2)
-    dnum = np.empty((n, 5))
-    dnum[:, 0] = -(y1 * u2 - y2 * u1)
-    dnum[:, 1] = -(y2 * u0 - y0 * u2)
-    dnum[:, 2] = -(y0 * u1 - y1 * u0)
-    yh = np.stack([y1 - y2 * a1, y2 * a0 - y0, y0 * a1 - y1 * a0], axis=1)
-    dnum[:, 3:] = yh @ B
-    ty = t0 * y0 + t1 * y1 + t2 * y2
-    # d (E h1)_c: rotation delta_kc (t . y) - t_k y_c, translation (b_j x y)_c
-    dex0 = np.empty((n, 5))
-    dex0[:, :3] = -np.outer(y0, t)
-    dex0[:, 0] += ty
-    dex0[:, 3:] = np.outer(y2, B[1]) - np.outer(y1, B[2])
-    dex1 = np.empty((n, 5))
-    dex1[:, :3] = -np.outer(y1, t)
-    dex1[:, 1] += ty
-    dex1[:, 3:] = np.outer(y0, B[2]) - np.outer(y2, B[0])
-    # d (E^T h2)_c: rotation (u x r_c)_k, translation -b_j . (h2 x r_c)
-    uu = np.stack([u0, u1, u2], axis=1)
-    hh = h2
-    det0 = np.concatenate([uu @ _skew(R[:, 0]), -(hh @ _skew(R[:, 0])) @ B], axis=1)
-    det1 = np.concatenate([uu @ _skew(R[:, 1]), -(hh @ _skew(R[:, 1])) @ B], axis=1)
-    dden = 2.0 * ((w2[0] * ex0)[:, None] * dex0 + (w2[1] * ex1)[:, None] * dex1
-                  + (w1[0] * et0)[:, None] * det0 + (w1[1] * et1)[:, None] * det1)
+    St = _skew(t)
+    y = h1 @ R.T
+    u = h2 @ St.T  # t x h2
+    ex = y @ St.T  # E h1 = t x y
+    num = np.einsum("ij,ij->i", h2, ex)
+    et = -(u @ R[:, :2])  # (E^T h2)_{0,1} = -r_c . u
+    den = np.maximum((ex[:, :2] ** 2) @ w2 + (et**2) @ w1, 1e-300)
+    ty = y @ t
+    # d num: rotation h2 (t.y) - t (y.h2) (= -(y x (t x h2))), translation B^T (y x h2)
+    yh2 = np.einsum("ij,ij->i", y, h2)
+    yxh2 = y[:, [1, 2, 0]] * h2[:, [2, 0, 1]] - y[:, [2, 0, 1]] * h2[:, [1, 2, 0]]
+    dnum = np.concatenate([h2 * ty[:, None] - yh2[:, None] * t, yxh2 @ B], axis=1)
+    # rows of the (9, 20) map from [y, u, h2] to the columns of d(E h1)_0, d(E h1)_1,
+    # d(E^T h2)_0, d(E^T h2)_1 (5 each); the (t . y) delta terms are added after
+    M = np.zeros((9, 4, 5))
+    for c in range(2):
+        M[0:3, c, :3] = -np.outer(np.eye(3)[c], t)  # rotation: -t_k y_c
+        M[0:3, c, 3:] = _skew(B[:, 0])[c][:, None] * np.array([1.0, 0.0]) + _skew(B[:, 1])[c][:, None] * np.array([0.0, 1.0])
+        Sr = _skew(R[:, c])
+        M[3:6, 2 + c, :3] = Sr  # rotation: (u x r_c)_k = (u @ [r_c]x)_k
+        M[6:9, 2 + c, 3:] = -Sr @ B  # translation: -b_j . (h2 x r_c)
+    D = (np.concatenate([y, u, h2], axis=1) @ M.reshape(9, 20)).reshape(-1, 4, 5)
+    D[:, 0, 0] += ty
+    D[:, 1, 1] += ty
+    coef = np.concatenate([ex[:, :2] * w2, et * w1], axis=1)  # (N, 4)
+    dden = 2.0 * np.einsum("nk,nkp->np", coef, D)
     sq = np.sqrt(den)
     r = num / sq
     J = dnum / sq[:, None] - (0.5 * num / (den * sq))[:, None] * dden
@@ -267,7 +262,10 @@ class EssentialEstimator:
         return pose_from_essential(E, self.x1[idx], self.x2[idx])[0]
 
     def refine(self, model: np.ndarray, inliers: np.ndarray) -> np.ndarray | None:
-        pose = self.pose(model, inliers)
+        # any of the four decompositions of E gives +-E back (the twisted pair flips the sign),
+        # so the cheirality vote is not needed to refine E for scoring
+        R, t = pose_candidates(model)
+        pose = Rigid3(R[0], t[0])
         idx = self._spread(inliers, self.max_lo_points)
         res = refine_relative_pose(pose, self.x1[idx], self.x2[idx], self.focal1, self.focal2,
                                    max_iterations=4, tolerance=1e-5)

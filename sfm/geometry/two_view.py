@@ -222,15 +222,23 @@ def estimate_two_view(x1: np.ndarray, x2: np.ndarray, camera1: Camera, camera2: 
         return fail
     inl = res_e.inlier_mask
     pose = est.pose(res_e.model, inl)
-    # final refinement: Cauchy loss on the correspondences within the refinement window, then
-    # once more on those of the refined pose
+    # final refinement: Cauchy loss on the correspondences within the refinement window; it
+    # converges on an even spread of at most 600 of them first (cheap iterations), then on all
+    # of them, and once more if the window's content changed
+    loss = options.refine_loss_scale * options.max_error_px
     r_e = sampson_error(essential_from_pose(pose), est.x1, est.x2, f1, f2)
+    near = np.abs(r_e) < options.refine_window * options.max_error_px
+    coarse = EssentialEstimator._spread(near, 600)
+    pose = refine_relative_pose(pose, est.x1[coarse], est.x2[coarse], f1, f2, loss_scale=loss,
+                                tolerance=options.refine_tolerance, max_iterations=30).pose
     for _ in range(2):
-        near = np.abs(r_e) < options.refine_window * options.max_error_px
-        pose = refine_relative_pose(pose, est.x1[near], est.x2[near], f1, f2,
-                                    loss_scale=options.refine_loss_scale * options.max_error_px,
+        pose = refine_relative_pose(pose, est.x1[near], est.x2[near], f1, f2, loss_scale=loss,
                                     tolerance=options.refine_tolerance, max_iterations=30).pose
         r_e = sampson_error(essential_from_pose(pose), est.x1, est.x2, f1, f2)
+        near_new = np.abs(r_e) < options.refine_window * options.max_error_px
+        if np.array_equal(near_new, near):
+            break
+        near = near_new
     inl = np.abs(r_e) < options.max_error_px
     E = essential_from_pose(pose)
     e2_E = r_e * r_e
