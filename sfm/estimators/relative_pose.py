@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from sfm.estimators.five_point import five_point
+from sfm.estimators.losses import CauchyLoss, TrivialLoss
 from sfm.geometry.essential import homogeneous, pose_candidates, pose_from_essential, sampson_error
 from sfm.geometry.rigid import Rigid3, skew
 
@@ -142,7 +143,7 @@ class RefineResult:
 
 
 def refine_relative_pose(pose: Rigid3, x1: np.ndarray, x2: np.ndarray, focal1=1.0, focal2=1.0, *,
-                         loss_scale: float | None = None, max_iterations: int = 20,
+                         loss_scale: float | None = None, loss=None, max_iterations: int = 20,
                          tolerance: float = 1e-10) -> RefineResult:
     """Levenberg-Marquardt on the Sampson errors (pixels) of the given correspondences.
 
@@ -153,19 +154,20 @@ def refine_relative_pose(pose: Rigid3, x1: np.ndarray, x2: np.ndarray, focal1=1.
     focal1, focal2 : focal lengths in pixels
     loss_scale : if given, a Cauchy loss ``s^2 log(1 + r^2 / s^2)`` with this scale in pixels
         (iteratively reweighted); otherwise least squares
+    loss : a loss of :mod:`sfm.estimators.losses` (overrides ``loss_scale``)
     max_iterations : LM iterations
     tolerance : stop when the relative decrease of the cost is below this, or the step is
         below ``tolerance`` (radians and unit-sphere units)
 
     Returns
     -------
-    :class:`RefineResult` with the cost ``0.5 * sum(loss(r))``.
+    :class:`RefineResult` with the cost ``0.5 * sum(rho(r^2))``.
     """
+    if loss is None:
+        loss = TrivialLoss() if loss_scale is None else CauchyLoss(loss_scale)
+
     def cost_of(r: np.ndarray) -> float:
-        if loss_scale is None:
-            return 0.5 * float(r @ r)
-        s2 = loss_scale**2
-        return 0.5 * s2 * float(np.log1p(r * r / s2).sum())
+        return 0.5 * float(loss.rho(r * r).sum())
 
     R, t = pose.rotation, pose.translation / np.linalg.norm(pose.translation)
     h1, h2 = homogeneous(x1), homogeneous(x2)
@@ -176,7 +178,7 @@ def refine_relative_pose(pose: Rigid3, x1: np.ndarray, x2: np.ndarray, focal1=1.
     lam = 1e-4
     it = 0
     for it in range(1, max_iterations + 1):
-        w = np.ones_like(r) if loss_scale is None else 1.0 / (1.0 + r * r / loss_scale**2)
+        w = loss.weight(r * r)
         Jw = J * w[:, None]
         H = J.T @ Jw
         g = Jw.T @ r

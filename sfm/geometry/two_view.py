@@ -19,6 +19,7 @@ import numpy as np
 
 from sfm.conventions import make_rng
 from sfm.estimators.gric import MODEL_DIMENSIONS, gric
+from sfm.estimators.losses import CauchyLoss
 from sfm.estimators.homography import HomographyEstimator, homography_dlt, homography_sampson_sq
 from sfm.estimators.ransac import RansacOptions, ransac
 from sfm.estimators.relative_pose import EssentialEstimator, refine_relative_pose
@@ -225,14 +226,14 @@ def estimate_two_view(x1: np.ndarray, x2: np.ndarray, camera1: Camera, camera2: 
     # final refinement: Cauchy loss on the correspondences within the refinement window; it
     # converges on an even spread of at most 600 of them first (cheap iterations), then on all
     # of them, and once more if the window's content changed
-    loss = options.refine_loss_scale * options.max_error_px
     r_e = sampson_error(essential_from_pose(pose), est.x1, est.x2, f1, f2)
     near = np.abs(r_e) < options.refine_window * options.max_error_px
+    loss = CauchyLoss(options.refine_loss_scale * options.max_error_px)
     coarse = EssentialEstimator._spread(near, 600)
-    pose = refine_relative_pose(pose, est.x1[coarse], est.x2[coarse], f1, f2, loss_scale=loss,
+    pose = refine_relative_pose(pose, est.x1[coarse], est.x2[coarse], f1, f2, loss=loss,
                                 tolerance=options.refine_tolerance, max_iterations=30).pose
     for _ in range(2):
-        pose = refine_relative_pose(pose, est.x1[near], est.x2[near], f1, f2, loss_scale=loss,
+        pose = refine_relative_pose(pose, est.x1[near], est.x2[near], f1, f2, loss=loss,
                                     tolerance=options.refine_tolerance, max_iterations=30).pose
         r_e = sampson_error(essential_from_pose(pose), est.x1, est.x2, f1, f2)
         near_new = np.abs(r_e) < options.refine_window * options.max_error_px
