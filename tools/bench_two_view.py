@@ -111,6 +111,8 @@ SUCCESS_DEG = 5.0
 MAX_LOGGED_EXCEPTIONS = 3
 
 METHODS = ("ours", "opencv", "pycolmap")
+#: ``TwoViewOptions`` fields given to ours (``--ours-option KEY=VALUE``); empty: the defaults.
+OURS_OPTIONS: dict = {}
 
 
 @dataclass(frozen=True)
@@ -152,7 +154,7 @@ def run_ours(x1: np.ndarray, x2: np.ndarray, camera: Camera, threshold: float, r
     """Our estimator (``sfm.geometry.two_view``); the pose of its essential matrix whatever GRIC decided."""
     from sfm.geometry.two_view import TwoViewOptions, estimate_two_view
 
-    result = estimate_two_view(x1, x2, camera, camera, TwoViewOptions(max_error_px=threshold), rng)
+    result = estimate_two_view(x1, x2, camera, camera, TwoViewOptions(**{**OURS_OPTIONS, "max_error_px": threshold}), rng)
     if not result.success:
         return Estimate(None, 0, result.decision)
     return Estimate(result.essential_pose, result.num_inliers, result.decision)
@@ -327,6 +329,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--nfeatures", type=int, default=SiftParams.nfeatures, help="SIFT nfeatures (default 8000)")
     parser.add_argument("--ratio", type=float, default=SiftParams.ratio, help="ratio test (default 0.8)")
     parser.add_argument("--json-out", type=Path, metavar="FILE", help="also write the JSON lines to FILE")
+    parser.add_argument("--ours-option", action="append", default=[], metavar="KEY=VALUE",
+                        help="a TwoViewOptions field for ours, e.g. refine_loss=squared (repeatable)")
     args = parser.parse_args(argv)
     if args.synthetic_pairs < 0:
         parser.error("--synthetic-pairs must be >= 0")
@@ -336,6 +340,21 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         parser.error("--ratio must be in (0, 1]")
     if args.no_synthetic:
         args.synthetic_pairs = 0
+    from sfm.geometry.two_view import TwoViewOptions
+
+    for item in args.ours_option:
+        key, sep, value = item.partition("=")
+        if not sep or key not in TwoViewOptions.__dataclass_fields__:
+            parser.error(f"--ours-option {item!r}: expected FIELD=VALUE with a TwoViewOptions field")
+        kind = type(getattr(TwoViewOptions(), key))
+        try:
+            OURS_OPTIONS[key] = value if kind is str else kind(float(value)) if kind is int else kind(value)
+        except ValueError:
+            parser.error(f"--ours-option {item!r}: {value!r} is not a {kind.__name__}")
+    try:
+        TwoViewOptions(**OURS_OPTIONS)
+    except ValueError as exc:
+        parser.error(f"--ours-option: {exc}")
     if args.sets is None:
         args.sets = list(GT_SETS) + [s for s in discover_sets(args.datasets) if s not in GT_SETS]
     args.cache = args.cache.expanduser()

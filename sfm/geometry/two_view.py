@@ -19,7 +19,7 @@ import numpy as np
 
 from sfm.conventions import make_rng
 from sfm.estimators.gric import MODEL_DIMENSIONS, gric
-from sfm.estimators.losses import CauchyLoss
+from sfm.estimators.losses import CauchyLoss, TrivialLoss
 from sfm.estimators.homography import HomographyEstimator, homography_dlt, homography_sampson_sq
 from sfm.estimators.ransac import RansacOptions, ransac
 from sfm.estimators.relative_pose import EssentialEstimator, refine_relative_pose
@@ -66,8 +66,10 @@ class TwoViewOptions:
     refine_window : the final pose refinement uses the correspondences within this many times
         ``max_error_px``, so that their influence fades smoothly instead of being cut at the
         threshold ...
-    refine_loss_scale : ... under a Cauchy loss with scale this times ``max_error_px`` (about
-        the matches' noise for a threshold of 2 to 3 sigma)
+    refine_loss : ... under a ``"cauchy"`` loss (heavy-tailed residuals, as of real matches)
+        or ``"squared"`` (least squares, efficient for Gaussian noise) ...
+    refine_loss_scale : ... with the Cauchy scale this times ``max_error_px`` (about the
+        matches' noise for a threshold of 2 to 3 sigma)
     refine_tolerance : relative cost decrease (or step) at which the final refinement stops
     seed : used when no generator is passed
     """
@@ -85,6 +87,7 @@ class TwoViewOptions:
     homography_noise_ratio: float = 1.5
     gric_lambda3: float = 2.0
     refine_window: float = 3.0
+    refine_loss: str = "cauchy"
     refine_loss_scale: float = 0.5
     refine_tolerance: float = 1e-6
     seed: int = 0
@@ -105,6 +108,8 @@ class TwoViewOptions:
         positive("homography_noise_ratio", self.homography_noise_ratio)
         positive("gric_lambda3", self.gric_lambda3)
         positive("refine_window", self.refine_window)
+        if self.refine_loss not in ("cauchy", "squared"):
+            raise ValueError(f"refine_loss: must be 'cauchy' or 'squared', got {self.refine_loss!r}")
         positive("refine_loss_scale", self.refine_loss_scale)
         positive("refine_tolerance", self.refine_tolerance)
 
@@ -228,7 +233,7 @@ def estimate_two_view(x1: np.ndarray, x2: np.ndarray, camera1: Camera, camera2: 
     # of them, and once more if the window's content changed
     r_e = sampson_error(essential_from_pose(pose), est.x1, est.x2, f1, f2)
     near = np.abs(r_e) < options.refine_window * options.max_error_px
-    loss = CauchyLoss(options.refine_loss_scale * options.max_error_px)
+    loss = CauchyLoss(options.refine_loss_scale * options.max_error_px) if options.refine_loss == "cauchy" else TrivialLoss()
     coarse = EssentialEstimator._spread(near, 600)
     pose = refine_relative_pose(pose, est.x1[coarse], est.x2[coarse], f1, f2, loss=loss,
                                 tolerance=options.refine_tolerance, max_iterations=30).pose
