@@ -348,7 +348,12 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
             parser.error(f"--ours-option {item!r}: expected FIELD=VALUE with a TwoViewOptions field")
         kind = type(getattr(TwoViewOptions(), key))
         try:
-            OURS_OPTIONS[key] = value if kind is str else kind(float(value)) if kind is int else kind(value)
+            if kind is bool:
+                if value.lower() not in ("true", "false", "1", "0"):
+                    raise ValueError(value)
+                OURS_OPTIONS[key] = value.lower() in ("true", "1")
+            else:
+                OURS_OPTIONS[key] = value if kind is str else kind(float(value)) if kind is int else kind(value)
         except ValueError:
             parser.error(f"--ours-option {item!r}: {value!r} is not a {kind.__name__}")
     try:

@@ -63,14 +63,18 @@ class TwoViewOptions:
     min_noise_px : lower bound of the estimated noise, pixels
     homography_noise_ratio : see ``noise_px``
     gric_lambda3 : GRIC's robust cap factor (Torr: 2)
-    refine_window : the final pose refinement uses the correspondences within this many times
+    refine_window : the robust refinement uses the correspondences within this many times
         ``max_error_px``, so that their influence fades smoothly instead of being cut at the
         threshold ...
+    refine_robust_points : ... at most this many of them, spread evenly ...
     refine_loss : ... under a ``"cauchy"`` loss (heavy-tailed residuals, as of real matches)
         or ``"squared"`` (least squares, efficient for Gaussian noise) ...
     refine_loss_scale : ... with the Cauchy scale this times ``max_error_px`` (about the
         matches' noise for a threshold of 2 to 3 sigma)
     refine_tolerance : relative cost decrease (or step) at which the final refinement stops
+    final_least_squares : after the robust refinement, refine by least squares on all the
+        inliers it selects (the robust fit keeps the outliers that fall near their epipolar
+        lines out better, least squares is the efficient estimate on what is left)
     seed : used when no generator is passed
     """
 
@@ -87,9 +91,11 @@ class TwoViewOptions:
     homography_noise_ratio: float = 1.5
     gric_lambda3: float = 2.0
     refine_window: float = 3.0
+    refine_robust_points: int = 600
     refine_loss: str = "cauchy"
     refine_loss_scale: float = 0.5
     refine_tolerance: float = 1e-6
+    final_least_squares: bool = True
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -97,7 +103,8 @@ class TwoViewOptions:
         in_range("confidence", self.confidence, 0.0, 1.0, lo_open=True, hi_open=True)
         if int(self.preemptive_points) < 0:
             raise ValueError(f"preemptive_points: must be >= 0, got {self.preemptive_points}")
-        for name in ("max_trials", "homography_max_trials", "homography_max_points", "min_inliers"):
+        for name in ("max_trials", "homography_max_trials", "homography_max_points", "min_inliers",
+                     "refine_robust_points"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name}: must be >= 1, got {getattr(self, name)}")
         if self.noise_px is not None:
@@ -228,24 +235,23 @@ def estimate_two_view(x1: np.ndarray, x2: np.ndarray, camera1: Camera, camera2: 
         return fail
     inl = res_e.inlier_mask
     pose = est.pose(res_e.model, inl)
-    # final refinement: Cauchy loss on the correspondences within the refinement window; it
-    # converges on an even spread of at most 600 of them first (cheap iterations), then on all
-    # of them, and once more if the window's content changed
+    # final refinement: a robust fit (Cauchy loss) on an even spread of at most
+    # refine_robust_points of the correspondences within the refinement window selects the
+    # inliers, which keeps out more of the outliers that lie near their epipolar lines than a
+    # threshold on the RANSAC model does; least squares on those inliers gives the estimate
     r_e = sampson_error(essential_from_pose(pose), est.x1, est.x2, f1, f2)
     near = np.abs(r_e) < options.refine_window * options.max_error_px
     loss = CauchyLoss(options.refine_loss_scale * options.max_error_px) if options.refine_loss == "cauchy" else TrivialLoss()
-    coarse = EssentialEstimator._spread(near, 600)
-    pose = refine_relative_pose(pose, est.x1[coarse], est.x2[coarse], f1, f2, loss=loss,
+    spread = EssentialEstimator._spread(near, options.refine_robust_points)
+    pose = refine_relative_pose(pose, est.x1[spread], est.x2[spread], f1, f2, loss=loss,
                                 tolerance=options.refine_tolerance, max_iterations=30).pose
-    for _ in range(2):
-        pose = refine_relative_pose(pose, est.x1[near], est.x2[near], f1, f2, loss=loss,
-                                    tolerance=options.refine_tolerance, max_iterations=30).pose
-        r_e = sampson_error(essential_from_pose(pose), est.x1, est.x2, f1, f2)
-        near_new = np.abs(r_e) < options.refine_window * options.max_error_px
-        if np.array_equal(near_new, near):
-            break
-        near = near_new
+    r_e = sampson_error(essential_from_pose(pose), est.x1, est.x2, f1, f2)
     inl = np.abs(r_e) < options.max_error_px
+    if options.final_least_squares and inl.sum() >= 5:
+        pose = refine_relative_pose(pose, est.x1[inl], est.x2[inl], f1, f2, tolerance=options.refine_tolerance,
+                                    max_iterations=30).pose
+        r_e = sampson_error(essential_from_pose(pose), est.x1, est.x2, f1, f2)
+        inl = np.abs(r_e) < options.max_error_px
     E = essential_from_pose(pose)
     e2_E = r_e * r_e
 
