@@ -1,0 +1,419 @@
+"""Correlation matching after Mayer (2008): rotation-normalized patches, correlation coefficient,
+best match checked in both directions.
+
+Patches are resampled in the frame of each point's orientation (the eigenvector of the structure
+tensor from the Förstner operator), so patches of rotated images correspond pixel by pixel.
+Patch ``(v, u)`` (row, column; ``u, v`` in ``[-r, r]``, ``r = (size - 1) / 2``) of a point at
+``x`` with orientation ``theta`` samples the image at::
+
+    x + scale * R(theta) @ (u, v),     R(theta) = [[cos, -sin], [sin, cos]]
+
+An image rotated by ``phi`` (``x2 = R(phi) x1 + t``) has ``theta2 = theta1 + phi``, and the two
+patches agree. A structure-tensor orientation is defined only modulo pi; with ``half_turn`` (the
+default) a pair is also correlated with the second patch turned by 180 degrees (its flattened
+vector reversed, exact, no resampling) and the better of both counts (``Matches.flipped``).
+
+The correlation coefficient (CCC) of two patches is the dot product of their zero-mean, unit-norm
+flattened vectors ("descriptors"); all pairs of two images are ONE matrix product ``D1 @ D2.T``,
+computed in row blocks that keep the memory below ``max_bytes``.
+
+Selection (Mayer: "only the best match", checked in both directions): ``i`` and ``j`` match when
+``j`` is the best partner of ``i`` among its candidates AND ``i`` the best partner of ``j`` among
+its candidates, and the CCC reaches ``min_ccc`` (0.5: loose, LSM checks again with 0.8). So no point
+is matched twice. An optional ratio test (Lowe) in both directions compares the descriptor
+distances ``sqrt(2 (1 - CCC))`` of the best and second best candidate; it is off by default,
+because Mayer found "best match only" better than "unambiguous only" on facades with repeated
+structure (there are too few unambiguous matches).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from scipy.spatial import cKDTree
+
+from sfm.validation import as_points, positive, same_length
+
+#: default limit on the temporary correlation blocks, bytes
+MAX_BYTES = 1 << 26
+
+
+@dataclass(frozen=True)
+class Matches:
+    """Matches between two point sets (M matches).
+
+    Attributes
+    ----------
+    i1 : (M,) indices into the points of image 1
+    i2 : (M,) indices into the points of image 2
+    ccc : (M,) correlation coefficients
+    flipped : (M,) the match holds with patch 2 turned by 180 degrees (orientation + pi)
+    """
+
+    i1: np.ndarray
+    i2: np.ndarray
+    ccc: np.ndarray
+    flipped: np.ndarray
+
+
+# --------------------------------------------------------------------------- patches
+
+
+def _as_image(image) -> np.ndarray:
+    img = np.asarray(image, dtype=np.float64)
+    if img.ndim != 2 or min(img.shape) < 2:
+        raise ValueError(f"image: expected a grey image of shape (H, W), got {img.shape}")
+    if not np.isfinite(img).all():
+        raise ValueError("image: has NaN or infinite values")
+    return img
+
+
+def _as_size(size) -> int:
+    if not isinstance(size, (int, np.integer)) or size < 3 or size % 2 == 0:
+        raise ValueError(f"size: must be an odd integer >= 3 (pixels), got {size!r}")
+    return int(size)
+
+
+def _as_angles(name: str, a, n: int) -> np.ndarray:
+    if a is None:
+        return np.zeros(n)
+    arr = np.asarray(a, dtype=np.float64)
+    if arr.shape != (n,):
+        raise ValueError(f"{name}: expected shape ({n},), got {arr.shape}")
+    if not np.isfinite(arr).all():
+        raise ValueError(f"{name}: has NaN or infinite values")
+    return arr
+
+
+def extract_patches(image: np.ndarray, xy: np.ndarray, orientation: np.ndarray | None = None, size: int = 15,
+                    scale: float = 1.0, interpolation: str = "linear") -> tuple[np.ndarray, np.ndarray]:
+    """Patches around points, resampled in the frame of each point's orientation.
+
+    Parameters
+    ----------
+    image : (H, W) float grey image
+    xy : (N, 2) pixels, patch centres
+    orientation : (N,) radians, frame of each patch (``None``: 0, the image axes)
+    size : odd patch side, samples
+    scale : sample spacing, pixels
+    interpolation : ``"linear"`` or ``"cubic"`` (``cv2.remap``; its 1/32-pixel quantization of the
+        sample positions does not matter for correlation)
+
+    Returns
+    -------
+    patches : (N, size, size) grey levels, ``patches[k, v + r, u + r]`` at ``xy + scale R(theta) (u, v)``
+    valid : (N,) all samples lie inside the image (with the interpolation's margin)
+    """
+    img = _as_image(image)
+    pts = as_points("xy", xy)
+    theta = _as_angles("orientation", orientation, len(pts))
+    s = _as_size(size)
+    step = positive("scale", scale)
+    flags = {"linear": cv2.INTER_LINEAR, "cubic": cv2.INTER_CUBIC}
+    if interpolation not in flags:
+        raise ValueError(f"interpolation: must be 'linear' or 'cubic', got {interpolation!r}")
+    r = (s - 1) // 2
+    u = np.arange(-r, r + 1) * step
+    uu, vv = np.meshgrid(u, u)  # [v, u]
+    c, sn = np.cos(theta)[:, None], np.sin(theta)[:, None]
+    map_x = (pts[:, :1] + c * uu.ravel() - sn * vv.ravel()).astype(np.float32)
+    map_y = (pts[:, 1:] + sn * uu.ravel() + c * vv.ravel()).astype(np.float32)
+    rows = 32000  # cv2.remap needs map sides below 32767
+    out = np.empty((len(pts), s * s))
+    for start in range(0, len(pts), rows):
+        sl = slice(start, start + rows)
+        out[sl] = cv2.remap(img, map_x[sl], map_y[sl], flags[interpolation], borderMode=cv2.BORDER_REPLICATE)
+    margin = 0.0 if interpolation == "linear" else 1.0
+    ext = r * step * (np.abs(np.cos(theta)) + np.abs(np.sin(theta)))  # half side of the bounding box
+    h, w = img.shape
+    valid = ((pts[:, 0] - ext >= margin) & (pts[:, 0] + ext <= w - 1 - margin)
+             & (pts[:, 1] - ext >= margin) & (pts[:, 1] + ext <= h - 1 - margin))
+    return out.reshape(-1, s, s), valid
+
+
+def normalize_patches(patches: np.ndarray, valid: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Zero-mean, unit-norm flattened patches (descriptors): the CCC of two patches is their dot product.
+
+    Parameters
+    ----------
+    patches : (N, s, s) grey levels
+    valid : (N,) optional mask of usable patches
+
+    Returns
+    -------
+    descriptors : (N, s*s), zero rows where not valid
+    valid : (N,) the given mask and the patch is not constant
+    """
+    p = np.asarray(patches, dtype=np.float64)
+    if p.ndim != 3 or p.shape[1] != p.shape[2]:
+        raise ValueError(f"patches: expected shape (N, s, s), got {p.shape}")
+    ok = np.ones(len(p), dtype=bool) if valid is None else np.asarray(valid, dtype=bool).copy()
+    if ok.shape != (len(p),):
+        raise ValueError(f"valid: expected shape ({len(p)},), got {ok.shape}")
+    flat = p.reshape(len(p), -1)
+    flat = flat - flat.mean(axis=1, keepdims=True)
+    norm = np.linalg.norm(flat, axis=1)
+    ok &= np.isfinite(norm) & (norm > 1e-9 * np.sqrt(flat.shape[1]))
+    desc = np.where(ok[:, None], flat / np.where(ok, norm, 1.0)[:, None], 0.0)
+    return desc, ok
+
+
+def initial_affine(orientation1: np.ndarray, orientation2: np.ndarray, flipped: np.ndarray | None = None,
+                   scale1: float = 1.0, scale2: float = 1.0) -> np.ndarray:
+    """Linear parts ``A`` image 1 -> image 2 implied by matched patch frames (the start for LSM).
+
+    ``A = (scale2 / scale1) R(theta2 + pi * flipped - theta1)``.
+
+    Parameters
+    ----------
+    orientation1, orientation2 : (M,) radians, of the matched points
+    flipped : (M,) from :class:`Matches` (``None``: all False)
+    scale1, scale2 : sample spacings of the patches, pixels
+
+    Returns
+    -------
+    (M, 2, 2)
+    """
+    t1 = np.asarray(orientation1, dtype=np.float64)
+    t2 = _as_angles("orientation2", orientation2, len(t1))
+    turn = np.zeros(len(t1), dtype=bool) if flipped is None else np.asarray(flipped, dtype=bool)
+    if turn.shape != t1.shape:
+        raise ValueError(f"flipped: expected shape {t1.shape}, got {turn.shape}")
+    k = positive("scale2", scale2) / positive("scale1", scale1)
+    a = t2 + np.pi * turn - t1
+    c, s = np.cos(a), np.sin(a)
+    return k * np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)
+
+
+# --------------------------------------------------------------------------- selection
+
+
+def _as_descriptors(name: str, d) -> np.ndarray:
+    arr = np.asarray(d, dtype=np.float64)
+    if arr.ndim != 2:
+        raise ValueError(f"{name}: expected shape (N, s*s), got {arr.shape}")
+    return arr
+
+
+def _as_mask(name: str, mask, n: int) -> np.ndarray:
+    if mask is None:
+        return np.ones(n, dtype=bool)
+    arr = np.asarray(mask, dtype=bool)
+    if arr.shape != (n,):
+        raise ValueError(f"{name}: expected shape ({n},), got {arr.shape}")
+    return arr
+
+
+def _check_common(desc1: np.ndarray, desc2: np.ndarray, min_ccc: float, ratio: float | None, max_bytes: int) -> None:
+    if desc1.shape[1] != desc2.shape[1]:
+        raise ValueError(f"desc1, desc2: descriptor lengths differ ({desc1.shape[1]} vs {desc2.shape[1]})")
+    if not -1.0 <= float(min_ccc) <= 1.0:
+        raise ValueError(f"min_ccc: must be in [-1, 1], got {min_ccc!r}")
+    if ratio is not None and not 0.0 < float(ratio) <= 1.0:
+        raise ValueError(f"ratio: must be in (0, 1] or None, got {ratio!r}")
+    if int(max_bytes) < 1:
+        raise ValueError(f"max_bytes: must be >= 1, got {max_bytes!r}")
+
+
+def _distinct(best: np.ndarray, second: np.ndarray, ratio: float | None) -> np.ndarray:
+    """Ratio test on descriptor distances ``sqrt(2 (1 - c))``: ``d_best < ratio * d_second``."""
+    if ratio is None:
+        return np.ones(best.shape, dtype=bool)
+    return (1.0 - best) < ratio * ratio * (1.0 - second)
+
+
+def _top2_merge(best: np.ndarray, second: np.ndarray, arg: np.ndarray, b2: np.ndarray, s2: np.ndarray,
+                a2: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Top two of the union of two (best, second, argbest) summaries; ties keep the first."""
+    take = b2 > best
+    return np.where(take, b2, best), np.maximum(np.minimum(best, b2), np.maximum(second, s2)), np.where(take, a2, arg)
+
+
+def _top2(C: np.ndarray, axis: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Best value, second best value and argbest of ``C`` along ``axis`` (-inf where absent)."""
+    arg = np.argmax(C, axis=axis)
+    best = np.take_along_axis(C, np.expand_dims(arg, axis), axis).squeeze(axis)
+    if C.shape[axis] < 2:
+        return best, np.full(best.shape, -np.inf), arg
+    second = -np.partition(-C, 1, axis=axis).take(1, axis=axis)
+    return best, second, arg
+
+
+def match_all(desc1: np.ndarray, desc2: np.ndarray, valid1: np.ndarray | None = None,
+              valid2: np.ndarray | None = None, *, min_ccc: float = 0.5, half_turn: bool = True,
+              ratio: float | None = None, max_bytes: int = MAX_BYTES) -> Matches:
+    """All-against-all correlation matching (the top pyramid level): mutual best matches.
+
+    Parameters
+    ----------
+    desc1 : (N1, s*s) descriptors of image 1 (:func:`normalize_patches`)
+    desc2 : (N2, s*s) descriptors of image 2
+    valid1, valid2 : (N1,), (N2,) masks of usable descriptors
+    min_ccc : smallest accepted correlation coefficient
+    half_turn : also correlate with patch 2 turned by 180 degrees (orientations modulo pi)
+    ratio : ``None`` (default, off) or the largest accepted ratio of best to second best
+        descriptor distance, applied in both directions
+    max_bytes : memory limit of the blocks of the correlation matrix
+
+    Returns
+    -------
+    :class:`Matches`, sorted by ``i1``
+    """
+    d1, d2 = _as_descriptors("desc1", desc1), _as_descriptors("desc2", desc2)
+    _check_common(d1, d2, min_ccc, ratio, max_bytes)
+    n1, n2 = len(d1), len(d2)
+    ok1, ok2 = _as_mask("valid1", valid1, n1), _as_mask("valid2", valid2, n2)
+    empty = Matches(np.zeros(0, np.intp), np.zeros(0, np.intp), np.zeros(0), np.zeros(0, bool))
+    if n1 == 0 or n2 == 0:
+        return empty
+    variants = (d2, d2[:, ::-1]) if half_turn else (d2,)
+    rows = max(1, int(max_bytes) // (8 * n2 * (len(variants) + 1)))
+    row_best, row_second = np.full(n1, -np.inf), np.full(n1, -np.inf)
+    row_arg, row_flip = np.zeros(n1, np.intp), np.zeros(n1, bool)
+    col_best, col_second, col_arg = np.full(n2, -np.inf), np.full(n2, -np.inf), np.zeros(n2, np.intp)
+    for start in range(0, n1, rows):
+        sl = slice(start, min(start + rows, n1))
+        blocks = [d1[sl] @ v.T for v in variants]
+        C = blocks[0] if len(blocks) == 1 else np.maximum(blocks[0], blocks[1])
+        C[~ok1[sl]] = -np.inf
+        C[:, ~ok2] = -np.inf
+        row_best[sl], row_second[sl], row_arg[sl] = _top2(C, axis=1)
+        if half_turn:
+            r = np.arange(C.shape[0])
+            row_flip[sl] = blocks[1][r, row_arg[sl]] > blocks[0][r, row_arg[sl]]
+        b, s, a = _top2(C, axis=0)
+        col_best, col_second, col_arg = _top2_merge(col_best, col_second, col_arg, b, s, a + start)
+    i1 = np.flatnonzero((col_arg[row_arg] == np.arange(n1)) & (row_best >= min_ccc) & np.isfinite(row_best))
+    i2 = row_arg[i1]
+    keep = _distinct(row_best[i1], row_second[i1], ratio) & _distinct(col_best[i2], col_second[i2], ratio)
+    i1, i2 = i1[keep], i2[keep]
+    return Matches(i1=i1, i2=i2, ccc=row_best[i1], flipped=row_flip[i1])
+
+
+def _pair_ccc(d1: np.ndarray, d2: np.ndarray, i: np.ndarray, j: np.ndarray, half_turn: bool,
+              max_bytes: int) -> tuple[np.ndarray, np.ndarray]:
+    """CCC (P,) of the candidate pairs ``(i, j)`` and whether the half turn gave it (P,)."""
+    ccc, flip = np.empty(len(i)), np.zeros(len(i), bool)
+    step = max(1, int(max_bytes) // (8 * d1.shape[1] * 3))
+    for start in range(0, len(i), step):
+        sl = slice(start, start + step)
+        a, b = d1[i[sl]], d2[j[sl]]
+        c = np.einsum("pk,pk->p", a, b)
+        if half_turn:
+            cf = np.einsum("pk,pk->p", a, b[:, ::-1])
+            flip[sl] = cf > c
+            c = np.maximum(c, cf)
+        ccc[sl] = c
+    return ccc, flip
+
+
+def _best_per_group(group: np.ndarray, c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For pairs grouped by ``group`` (P,): a mask of the best pair of each group (first on ties) and,
+    per pair, the second best value of its group (-inf if alone)."""
+    if len(c) == 0:
+        return np.zeros(0, bool), np.zeros(0)
+    order = np.lexsort((-c, group))
+    g = group[order]
+    first = np.r_[True, g[1:] != g[:-1]]
+    best = np.zeros(len(c), bool)
+    best[order[first]] = True
+    has_second = np.r_[~first[1:], False] & first  # the next pair is in the same group
+    starts = np.flatnonzero(first)
+    second_val = np.full(len(starts), -np.inf)
+    second_val[has_second[starts]] = c[order[starts[has_second[starts]] + 1]]
+    group_of = np.cumsum(first) - 1  # group number of each sorted pair
+    second = np.empty(len(c))
+    second[order] = second_val[group_of]
+    return best, second
+
+
+def _candidate_pairs(xy2: np.ndarray, predicted: np.ndarray | None, radius: float | None, lines: np.ndarray | None,
+                     band: float | None, n1: int, max_bytes: int) -> tuple[np.ndarray, np.ndarray]:
+    """Pairs (i, j) with ``|xy2[j] - predicted[i]| <= radius`` and/or distance of ``xy2[j]`` to
+    ``lines[i]`` ``<= band``."""
+    if predicted is not None:
+        tree1, tree2 = cKDTree(predicted), cKDTree(xy2)
+        pairs = tree1.sparse_distance_matrix(tree2, radius, output_type="ndarray")
+        i, j = pairs["i"].astype(np.intp), pairs["j"].astype(np.intp)
+        if lines is not None:
+            near = np.abs(np.einsum("pk,pk->p", lines[i, :2], xy2[j]) + lines[i, 2]) <= band
+            i, j = i[near], j[near]
+        return i, j
+    out_i, out_j = [], []
+    rows = max(1, int(max_bytes) // (8 * max(len(xy2), 1) * 2))
+    for start in range(0, n1, rows):
+        sl = slice(start, min(start + rows, n1))
+        dist = np.abs(lines[sl, :2] @ xy2.T + lines[sl, 2:3])
+        ii, jj = np.nonzero(dist <= band)
+        out_i.append(ii + start)
+        out_j.append(jj)
+    return np.concatenate(out_i).astype(np.intp), np.concatenate(out_j).astype(np.intp)
+
+
+def _as_lines(lines, n: int) -> np.ndarray:
+    arr = np.asarray(lines, dtype=np.float64)
+    if arr.shape != (n, 3):
+        raise ValueError(f"lines: expected shape ({n}, 3), got {arr.shape}")
+    norm = np.linalg.norm(arr[:, :2], axis=1)
+    if not np.isfinite(arr).all() or (norm <= 0).any():
+        raise ValueError("lines: need finite (a, b, c) with (a, b) != 0")
+    return arr / norm[:, None]
+
+
+def match_guided(desc1: np.ndarray, desc2: np.ndarray, xy2: np.ndarray, *, predicted: np.ndarray | None = None,
+                 radius: float | None = None, lines: np.ndarray | None = None, band: float | None = None,
+                 valid1: np.ndarray | None = None, valid2: np.ndarray | None = None, min_ccc: float = 0.5,
+                 half_turn: bool = True, ratio: float | None = None, max_bytes: int = MAX_BYTES) -> Matches:
+    """Guided correlation matching: only candidates near a prediction are correlated.
+
+    A point ``j`` of image 2 is a candidate of point ``i`` of image 1 when it lies within ``radius``
+    of ``predicted[i]`` (e.g. a trifocal transfer) and/or within ``band`` of the epipolar line
+    ``lines[i]``; with both, both must hold. The selection is the mutual best among candidates,
+    as in :func:`match_all`.
+
+    Parameters
+    ----------
+    desc1 : (N1, s*s), desc2 : (N2, s*s) descriptors (:func:`normalize_patches`)
+    xy2 : (N2, 2) pixels, the points of image 2
+    predicted : (N1, 2) pixels, predicted positions in image 2, with ``radius`` (pixels)
+    lines : (N1, 3) epipolar lines ``a x + b y + c = 0`` in image 2, with ``band`` (pixels)
+    valid1, valid2, min_ccc, half_turn, ratio, max_bytes : as in :func:`match_all`
+
+    Returns
+    -------
+    :class:`Matches`, sorted by ``i1``
+    """
+    d1, d2 = _as_descriptors("desc1", desc1), _as_descriptors("desc2", desc2)
+    _check_common(d1, d2, min_ccc, ratio, max_bytes)
+    n1, n2 = len(d1), len(d2)
+    p2 = as_points("xy2", xy2)
+    same_length(("desc2", "xy2"), d2, p2)
+    if (predicted is None) != (radius is None):
+        raise ValueError("predicted, radius: give both or neither")
+    if (lines is None) != (band is None):
+        raise ValueError("lines, band: give both or neither")
+    if predicted is None and lines is None:
+        raise ValueError("predicted/radius or lines/band: at least one guide is needed")
+    pred = None
+    if predicted is not None:
+        pred = as_points("predicted", predicted)
+        same_length(("desc1", "predicted"), d1, pred)
+        radius = positive("radius", radius)
+    lin = None
+    if lines is not None:
+        lin = _as_lines(lines, n1)
+        band = positive("band", band)
+    ok1, ok2 = _as_mask("valid1", valid1, n1), _as_mask("valid2", valid2, n2)
+    if n1 == 0 or n2 == 0:
+        return Matches(np.zeros(0, np.intp), np.zeros(0, np.intp), np.zeros(0), np.zeros(0, bool))
+    i, j = _candidate_pairs(p2, pred, radius, lin, band, n1, max_bytes)
+    keep = ok1[i] & ok2[j]
+    i, j = i[keep], j[keep]
+    c, flip = _pair_ccc(d1, d2, i, j, half_turn, max_bytes)
+    best_i, second_i = _best_per_group(i, c)
+    best_j, second_j = _best_per_group(j, c)
+    sel = best_i & best_j & (c >= min_ccc) & _distinct(c, second_i, ratio) & _distinct(c, second_j, ratio)
+    order = np.argsort(i[sel], kind="stable")
+    return Matches(i1=i[sel][order], i2=j[sel][order], ccc=c[sel][order], flipped=flip[sel][order])

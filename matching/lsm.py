@@ -1,0 +1,580 @@
+"""Affine least-squares matching (Gruen 1985), batched Gauss-Newton over all matches at once.
+
+For each match a template of ``patch_size x patch_size`` pixels of image 1 is taken on the
+*integer* pixel grid around the nearest pixel of ``x1`` (so the template is not resampled and its
+noise stays white). Image 2 is modelled as::
+
+    T(x) = gain * I2(x2 + A (x - x1)) + offset          x = the template's pixel centres
+
+with 8 unknowns per match: ``x2`` (2, the image-2 position of ``x1``), the linear part ``A``
+(4) and the radiometric ``gain``, ``offset`` (2). ``I2`` is evaluated by our own cubic B-spline
+interpolation (prefiltered, so it passes through the pixels) together with the analytic gradient
+of the interpolant: the objective is smooth (no 1/32-pixel quantization as in ``cv2.remap``), the
+Jacobian exact, and the interpolation error on fine texture smaller than with cubic convolution.
+All matches iterate together (in blocks of ``block_size``); converged or failed matches leave the
+active set.
+
+Noise model (``LsmOptions.noise_model``)
+    Both images carry white noise of the same variance ``sigma_n^2`` (the same camera). The
+    residual at the true parameters is ``n1 - gain * K n2``: ``n1`` the template's noise and ``K``
+    the interpolation of image 2 (row ``K_k`` for template pixel ``k``, 16 B-spline taps after the
+    prefilter). Interpolating between pixels *averages* noise: ``|K_k|^2 = 1`` on a pixel centre,
+    0.57 at a half-pixel offset in x and y. Three consequences, all handled by ``"interpolation"``
+    (the default):
+
+    * the residual variance, hence ``s0^2``, is smaller than the noise that moves the estimate
+      (the smooth gradient pattern that turns noise into a shift sees ``n2`` almost unaveraged), so
+      the textbook covariance ``s0^2 [N^-1]_xx`` is optimistic. We estimate
+      ``sigma_n^2 = sum(r^2) / (sum_k (1 + gain^2 |K_k|^2) (n - 8) / n)`` and, with the shift
+      update ``dx2 = b^T r``, ``b = W J [N0^-1]_{:, x}``, use the sandwich
+      ``cov = sigma_n^2 (b^T b + gain^2 (K^T b)^T (K^T b))``, ``K^T b`` accumulated on image 2's grid;
+    * the expected cost ``sigma_n^2 sum_k w_k (1 + gain^2 |K_k(p)|^2)`` depends on the sub-pixel
+      position, so plain least squares is *biased* towards half-pixel positions (about 0.5 sigma of
+      the shift for a pure translation at 2 grey levels of noise). We minimise the corrected cost
+      ``1/2 sum_k w_k r_k^2 - 1/2 sigma_n^2 gain^2 sum_k w_k |K_k(p)|^2`` whose expectation no longer
+      depends on the noise (it also removes the noise's attenuation of ``gain``);
+    * the Jacobian comes from the noisy image 2 (errors in variables): ``N = J^T W J`` is inflated
+      by the noise's own gradients, while those gradients times the template's noise add to the
+      error (together about 10 % of the variance at 2 grey levels on our test texture). The sandwich
+      uses ``N0 = N - sigma_n^2 E[Jn^T W Jn]`` (closed form from the prefilter's autocorrelation), or
+      ``N`` itself where ``N0`` is not positive definite (noise comparable to the texture).
+
+    ``"white"`` is the textbook estimator for comparison: plain least squares and
+    ``cov = s0^2 [N^-1]_xx``, ``s0^2 = sum(w r^2) / (n - 8)``. In ``tests/test_lsm.py`` its mean
+    ``e^T cov^-1 e`` is about 3.0 for sub-pixel translations and 2.2 under an affine distortion
+    (instead of 2); with ``"interpolation"`` it is 2.05 and 1.98.
+
+Accuracy
+    ``sigma = sqrt(largest eigenvalue of cov)`` (pixels of the level matched): the standard
+    deviation in the worst direction, the conservative choice for the ``max_sigma`` test.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import cv2
+import numpy as np
+
+from sfm.validation import as_points, in_range, positive, same_length
+
+N_PARAMS = 8  # x2 (2), A (4, row-major), gain, offset
+
+
+@dataclass(frozen=True)
+class LsmOptions:
+    """Options of :func:`least_squares_match` (lengths in pixels of the images matched).
+
+    Attributes
+    ----------
+    patch_size : odd template side in pixels (>= 5); 15 gives 225 observations for 8 unknowns.
+    gaussian_sigma : pixels; ``None`` weights all template pixels equally, otherwise pixel ``u``
+        gets weight ``exp(-|u|^2 / (2 gaussian_sigma^2))`` (emphasises the centre, reduces the
+        influence of the patch corners where an affine model of a curved surface fails first).
+    max_iterations : Gauss-Newton iterations at most.
+    tolerance : pixels; converged when the largest change of the mapped patch corners
+        (``|dx2| + r |dA|_F``, r = patch radius) falls below it.
+    ccc_min : the final correlation coefficient template / resampled patch must reach it.
+    max_sigma : pixels; the accuracy ``sqrt(largest eigenvalue of cov)`` must not exceed it.
+    max_shift : pixels; ``|x2 - x2_initial|`` beyond it is divergence (``None``: the patch radius).
+    scale_range : (lo, hi); the singular values of ``A`` must stay inside, else divergence.
+    noise_model : ``"interpolation"`` (bias-corrected, calibrated covariance; default) or
+        ``"white"`` (textbook least squares and covariance, optimistic); see the module docstring.
+    block_size : matches iterated together (a speed knob: blocks of a few hundred keep the arrays in
+        the CPU cache; results do not depend on it).
+    """
+
+    patch_size: int = 15
+    gaussian_sigma: float | None = None
+    max_iterations: int = 30
+    tolerance: float = 1e-3
+    ccc_min: float = 0.8
+    max_sigma: float = 0.1
+    max_shift: float | None = None
+    scale_range: tuple[float, float] = (0.25, 4.0)
+    noise_model: Literal["interpolation", "white"] = "interpolation"
+    block_size: int = 200
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.patch_size, (int, np.integer)) or self.patch_size < 5 or self.patch_size % 2 == 0:
+            raise ValueError(f"patch_size: must be an odd integer >= 5 (pixels), got {self.patch_size!r}")
+        if self.gaussian_sigma is not None:
+            positive("gaussian_sigma", self.gaussian_sigma)
+        if not isinstance(self.max_iterations, (int, np.integer)) or self.max_iterations < 1:
+            raise ValueError(f"max_iterations: must be an integer >= 1, got {self.max_iterations!r}")
+        positive("tolerance", self.tolerance)
+        in_range("ccc_min", self.ccc_min, -1.0, 1.0)
+        positive("max_sigma", self.max_sigma)
+        if self.max_shift is not None:
+            positive("max_shift", self.max_shift)
+        lo, hi = self.scale_range
+        positive("scale_range[0]", lo)
+        if not hi > lo:
+            raise ValueError(f"scale_range: expected lo < hi, got {self.scale_range!r}")
+        if not isinstance(self.block_size, (int, np.integer)) or self.block_size < 1:
+            raise ValueError(f"block_size: must be an integer >= 1, got {self.block_size!r}")
+        if self.noise_model not in ("interpolation", "white"):
+            raise ValueError(f"noise_model: must be 'interpolation' or 'white', got {self.noise_model!r}")
+
+    @property
+    def radius(self) -> int:
+        """Half the patch side, pixels."""
+        return self.patch_size // 2
+
+
+@dataclass(frozen=True)
+class LsmResult:
+    """Per-match results of :func:`least_squares_match` (N matches).
+
+    ``x2``, ``A``, ``gain``, ``offset`` are the last iterate (meaningless where ``converged`` is
+    False); ``ccc``, ``cov``, ``sigma``, ``noise`` are NaN where not converged.
+
+    Attributes
+    ----------
+    x2 : (N, 2) pixels, image-2 position of the template centre ``x1``
+    A : (N, 2, 2) linear part of the affine map image 1 -> image 2
+    gain, offset : (N,) radiometric parameters (``T = gain * I2 + offset``, grey levels)
+    ccc : (N,) correlation coefficient of template and resampled patch at the solution
+    cov : (N, 2, 2) pixels^2, covariance of ``x2``
+    sigma : (N,) pixels, ``sqrt(largest eigenvalue of cov)``
+    noise : (N,) grey levels, estimated standard deviation of the image noise (per image)
+    iterations : (N,) Gauss-Newton iterations used
+    converged : (N,) the iteration converged without diverging or leaving an image
+    success : (N,) ``converged & ccc >= ccc_min & sigma <= max_sigma``
+    """
+
+    x2: np.ndarray
+    A: np.ndarray
+    gain: np.ndarray
+    offset: np.ndarray
+    ccc: np.ndarray
+    cov: np.ndarray
+    sigma: np.ndarray
+    noise: np.ndarray
+    iterations: np.ndarray
+    converged: np.ndarray
+    success: np.ndarray
+
+
+# --------------------------------------------------------------------------- cubic B-spline interpolation
+
+_Z = np.sqrt(3.0) - 2.0  # pole of the cubic B-spline prefilter
+_PREFILTER_HALF = 12  # taps each side of the truncated prefilter, |z|^13 < 4e-8
+#: (25,) impulse response ``h[m] = sqrt(3) z^|m|`` of the inverse of (1, 4, 1) / 6, truncated at |m| <= 12
+PREFILTER = np.sqrt(3.0) * _Z ** np.abs(np.arange(-_PREFILTER_HALF, _PREFILTER_HALF + 1))
+#: (4, 4) B-spline weights as polynomials: ``w_a(t) = sum_p _BSPLINE[a, p] t^p`` for the taps at -1, 0, 1, 2
+_BSPLINE = np.array([[1.0, -3.0, 3.0, -1.0], [4.0, 0.0, -6.0, 3.0], [1.0, 3.0, 3.0, -3.0], [0.0, 0.0, 0.0, 1.0]]) / 6.0
+_DBSPLINE = _BSPLINE[:, 1:] * np.arange(1, 4)  # d/dt of the weights, (4, 3)
+
+
+def _noise_polynomial(left: np.ndarray, right: np.ndarray) -> np.ndarray:
+    """Ascending coefficients in t of ``u(t)^T R v(t)`` for tap polynomials ``left, right : (4, p)``;
+    ``R[a, b] = sum_m h[m] h[m + a - b]`` is the autocorrelation of the prefilter, so this is the
+    covariance factor of two linear functionals of spline-interpolated white noise."""
+    lag = np.arange(4)
+    rho = 3.0 * _Z**lag * (lag + (1 + _Z**2) / (1 - _Z**2))  # autocorrelation of h (closed form)
+    R = rho[np.abs(lag[:, None] - lag[None, :])]
+    Q = left.T @ R @ right  # Q[p, q] multiplies t^(p + q)
+    return np.array([np.fliplr(Q).trace(offset=Q.shape[1] - 1 - s) for s in range(Q.shape[0] + Q.shape[1] - 1)])
+
+
+_Q = _noise_polynomial(_BSPLINE, _BSPLINE)  # var of interpolated noise / sigma^2 along one axis
+_DQ = _Q[1:] * np.arange(1, 7)  # its derivative w.r.t. t
+_QD = _noise_polynomial(_DBSPLINE, _DBSPLINE)  # var of the interpolant's derivative / sigma^2
+
+
+def _polyval(coef: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Horner evaluation of ascending coefficients ``coef`` at ``t``."""
+    out = np.full_like(t, coef[-1])
+    for c in coef[-2::-1]:
+        out *= t
+        out += c
+    return out
+
+
+def spline_coefficients(image: np.ndarray) -> np.ndarray:
+    """Cubic B-spline coefficients ``c`` of an (H, W) image (mirror boundaries) such that
+    ``sum_ij c_ij beta3(x - i) beta3(y - j)`` interpolates the pixel values."""
+    img = _as_image("image", image)
+    return cv2.sepFilter2D(img, cv2.CV_64F, PREFILTER, PREFILTER, borderType=cv2.BORDER_REFLECT_101)
+
+
+@dataclass(frozen=True)
+class _Taps:
+    """Spline taps of M sample points: top-left tap (ix, iy) (M,), the fractions tx, ty (M,), the
+    x/y weights and their derivatives (4, M) (tap-major: long inner loops)."""
+
+    ix: np.ndarray
+    iy: np.ndarray
+    tx: np.ndarray
+    ty: np.ndarray
+    wx: np.ndarray
+    wy: np.ndarray
+    dwx: np.ndarray
+    dwy: np.ndarray
+
+    def rows(self, keep: np.ndarray, n: int) -> _Taps:
+        """The taps of the matches ``keep`` (boolean over K matches of ``n`` samples each)."""
+        sel = np.repeat(keep, n)
+        return _Taps(*(getattr(self, f)[..., sel] for f in ("ix", "iy", "tx", "ty", "wx", "wy", "dwx", "dwy")))
+
+
+def _bspline_weights(t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Cubic B-spline weights of the taps at -1, 0, 1, 2 for fractions ``t : (M,)`` and d/dt: (4, M) each."""
+    t2, t3, s = t * t, t * t * t, 1.0 - t
+    w, dw = np.empty((4, len(t))), np.empty((4, len(t)))
+    w[0], w[1], w[2], w[3] = s * s * s, 3.0 * t3 - 6.0 * t2 + 4.0, -3.0 * t3 + 3.0 * t2 + 3.0 * t + 1.0, t3
+    dw[0], dw[1], dw[2], dw[3] = -0.5 * s * s, 1.5 * t2 - 2.0 * t, -1.5 * t2 + t + 0.5, 0.5 * t2
+    return w / 6.0, dw
+
+
+def _taps(x: np.ndarray, y: np.ndarray, shape: tuple[int, int]) -> tuple[_Taps, np.ndarray]:
+    """Taps of points ``(x, y) : (M,)`` in an image of ``shape`` (H, W) and the (M,) mask of points whose
+    4x4 neighbourhood lies inside (``1 <= x < W - 2``); outside points are clamped (their values are junk)."""
+    h, w = shape
+    fx, fy = np.floor(x), np.floor(y)
+    inside = (fx >= 1) & (fx <= w - 3) & (fy >= 1) & (fy <= h - 3)
+    fx, fy = np.clip(fx, 1, w - 3), np.clip(fy, 1, h - 3)
+    tx, ty = np.clip(x - fx, 0.0, 1.0), np.clip(y - fy, 0.0, 1.0)
+    wx, dwx = _bspline_weights(tx)
+    wy, dwy = _bspline_weights(ty)
+    return _Taps(fx.astype(np.int32) - 1, fy.astype(np.int32) - 1, tx, ty, wx, wy, dwx, dwy), inside
+
+
+def _gather(coeffs: np.ndarray, taps: _Taps) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Spline values, d/dx and d/dy of the interpolant (M,) each at the taps."""
+    w = coeffs.shape[1]
+    offs = (np.arange(4, dtype=np.int32)[:, None] * w + np.arange(4, dtype=np.int32)[None, :]).ravel()
+    vals = coeffs.ravel()[offs[:, None] + (taps.iy * w + taps.ix)[None, :]].reshape(4, 4, -1)  # [row, col, m]
+    along_x = np.einsum("abm,bm->am", vals, taps.wx)
+    along_dx = np.einsum("abm,bm->am", vals, taps.dwx)
+    return (np.einsum("am,am->m", along_x, taps.wy), np.einsum("am,am->m", along_dx, taps.wy),
+            np.einsum("am,am->m", along_x, taps.dwy))
+
+
+def sample_spline(image: np.ndarray, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Cubic B-spline interpolation (prefiltered, so it passes through the pixel values) with the
+    analytic gradient of the interpolant.
+
+    Parameters
+    ----------
+    image : (H, W) float grey image
+    xy : (M, 2) pixels (centre of the top-left pixel at (0, 0))
+
+    Returns
+    -------
+    values : (M,) grey levels (NaN outside)
+    gradient : (M, 2) grey levels per pixel, (d/dx, d/dy) (NaN outside)
+    inside : (M,) the 4x4 neighbourhood of the point lies inside the image (``1 <= x < W - 2``)
+    """
+    coeffs = spline_coefficients(image)
+    pts = as_points("xy", xy)
+    taps, inside = _taps(pts[:, 0], pts[:, 1], coeffs.shape)
+    value, gx, gy = _gather(coeffs, taps)
+    grad = np.stack([gx, gy], axis=-1)
+    value[~inside] = np.nan
+    grad[~inside] = np.nan
+    return value, grad, inside
+
+
+def interpolated_noise_factor(t: np.ndarray) -> np.ndarray:
+    """Variance factor ``|K|^2`` of white noise interpolated by the cubic spline at fractional
+    offsets ``t : (..., 2)`` (pixels, in [0, 1)) from the pixel centre: 1 at 0, 0.57 at (0.5, 0.5)."""
+    t = np.asarray(t, dtype=np.float64)
+    return _polyval(_Q, t[..., 0]) * _polyval(_Q, t[..., 1])
+
+
+# --------------------------------------------------------------------------- least-squares matching
+
+
+def _as_image(name: str, image) -> np.ndarray:
+    img = np.asarray(image, dtype=np.float64)
+    if img.ndim != 2 or min(img.shape) < 4:
+        raise ValueError(f"{name}: expected a grey image of shape (H, W) with H, W >= 4, got {img.shape}")
+    if not np.isfinite(img).all():
+        raise ValueError(f"{name}: has NaN or infinite values")
+    return img
+
+
+def _as_affines(A, n: int) -> np.ndarray:
+    if A is None:
+        return np.broadcast_to(np.eye(2), (n, 2, 2)).copy()
+    arr = np.asarray(A, dtype=np.float64)
+    if arr.shape != (n, 2, 2):
+        raise ValueError(f"A: expected shape ({n}, 2, 2), got {arr.shape}")
+    if not np.isfinite(arr).all():
+        raise ValueError("A: has NaN or infinite values")
+    return arr.copy()
+
+
+def _template(image1: np.ndarray, x1: np.ndarray, radius: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Templates on the integer grid around ``round(x1)``: values (N, n), offsets ``grid - x1``
+    (N, 2, n), template inside image 1 (N,)."""
+    h, w = image1.shape
+    c = np.rint(x1).astype(np.intp)
+    inside = (c[:, 0] >= radius) & (c[:, 0] < w - radius) & (c[:, 1] >= radius) & (c[:, 1] < h - radius)
+    c = np.where(inside[:, None], c, radius)
+    u = np.arange(-radius, radius + 1)
+    gx, gy = np.meshgrid(u, u)  # row-major patch: index = (v + r) * s + (u + r)
+    px = c[:, :, None] + np.stack([gx.ravel(), gy.ravel()])[None]  # (N, 2, n) integer pixels
+    return image1[px[:, 1], px[:, 0]], px - x1[:, :, None], inside
+
+
+def _weights(options: LsmOptions) -> np.ndarray:
+    """(n,) template weights (ones, or the Gaussian window)."""
+    r = options.radius
+    if options.gaussian_sigma is None:
+        return np.ones((2 * r + 1) ** 2)
+    g = np.exp(-0.5 * (np.arange(-r, r + 1) / options.gaussian_sigma) ** 2)
+    return np.outer(g, g).ravel()
+
+
+def _pearson(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise correlation coefficients of (K, n) arrays (0 where a row is constant)."""
+    a = a - a.mean(axis=1, keepdims=True)
+    b = b - b.mean(axis=1, keepdims=True)
+    den = np.sqrt((a * a).sum(1) * (b * b).sum(1))
+    return np.where(den > 0, (a * b).sum(1) / np.where(den > 0, den, 1.0), 0.0)
+
+
+def _jacobian(grad: np.ndarray, values: np.ndarray, d: np.ndarray, gain: np.ndarray) -> np.ndarray:
+    """(K, 8, n) derivatives (transposed Jacobian) of the model ``gain * I2(x2 + A d) + offset`` w.r.t.
+    (x2, A row-major, gain, offset); ``grad, d : (K, 2, n)``, ``values : (K, n)``."""
+    g = grad * gain[:, None, None]
+    Jt = np.empty((len(values), N_PARAMS, values.shape[1]))
+    Jt[:, 0:2] = g
+    Jt[:, 2:4] = g[:, 0:1] * d  # dm/dA_0j = gain g_x d_j
+    Jt[:, 4:6] = g[:, 1:2] * d
+    Jt[:, 6] = values
+    Jt[:, 7] = 1.0
+    return Jt
+
+
+def _noise_factors(taps: _Taps, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """``|K_k|^2 : (K, n)`` (variance factor of interpolated white noise) and its derivative w.r.t.
+    the sample position, (K, 2, n); ``shape = (K, n)``."""
+    qx, qy = _polyval(_Q, taps.tx).reshape(shape), _polyval(_Q, taps.ty).reshape(shape)
+    dqx, dqy = _polyval(_DQ, taps.tx).reshape(shape), _polyval(_DQ, taps.ty).reshape(shape)
+    return qx * qy, np.stack([dqx * qy, qx * dqy], axis=1)
+
+
+def _noise_variance(r: np.ndarray, k2: np.ndarray, gain: np.ndarray) -> np.ndarray:
+    """(K,) ``sigma_n^2`` per match from residuals ``r : (K, n)`` under the equal-noise model."""
+    n = r.shape[1]
+    return (r * r).sum(1) / ((1.0 + (gain * gain)[:, None] * k2).sum(1) * (n - N_PARAMS) / n)
+
+
+def _gradient_noise_normal(taps: _Taps, d: np.ndarray, gain: np.ndarray, wts: np.ndarray) -> np.ndarray:
+    """(K, 8, 8) ``E[Jn^T W Jn] / sigma_n^2``: what the interpolated noise of image 2 adds to the
+    normal matrix through the Jacobian (noisy gradients and values), ``d : (K, 2, n)``.
+
+    Per sample, ``(dn/dx, dn/dy, n)`` has covariance ``sigma_n^2 S`` with ``S`` built from the
+    one-axis factors ``q = w^T R w``, ``s = w'^T R w = q'/2`` and ``qd = w'^T R w'``."""
+    k, _, n = d.shape
+    shape = (k, n)
+    qx, qy = _polyval(_Q, taps.tx).reshape(shape), _polyval(_Q, taps.ty).reshape(shape)
+    sx, sy = 0.5 * _polyval(_DQ, taps.tx).reshape(shape), 0.5 * _polyval(_DQ, taps.ty).reshape(shape)
+    rx, ry = _polyval(_QD, taps.tx).reshape(shape), _polyval(_QD, taps.ty).reshape(shape)
+    g = gain[:, None, None]
+    Ux, Uy, Un = np.zeros((k, N_PARAMS, n)), np.zeros((k, N_PARAMS, n)), np.zeros((k, N_PARAMS, n))
+    Ux[:, 0:1], Ux[:, 2:4] = g, g * d  # columns carrying dn/dx: x2_x, A_00, A_01 (see _jacobian)
+    Uy[:, 1:2], Uy[:, 4:6] = g, g * d  # columns carrying dn/dy: x2_y, A_10, A_11
+    Un[:, 6] = 1.0  # the gain column holds the noisy values
+    U = (Ux, Uy, Un)
+    S = ((rx * qy, sx * sy, sx * qy), (sx * sy, qx * ry, qx * sy), (sx * qy, qx * sy, qx * qy))
+    return sum((U[a] * (S[a][b] * wts)[:, None, :]) @ U[b].transpose(0, 2, 1) for a in range(3) for b in range(3))
+
+
+def _noise_gradient(k2: np.ndarray, dk2: np.ndarray, d: np.ndarray, gain: np.ndarray, wts: np.ndarray) -> np.ndarray:
+    """(K, 8) gradient of ``S = gain^2 sum_k w_k |K_k|^2`` w.r.t. (x2, A, gain, offset); ``dk2, d : (K, 2, n)``."""
+    wg = dk2 * wts  # (K, 2, n)
+    g2 = (gain * gain)[:, None]
+    dA = (wg @ d.transpose(0, 2, 1)).reshape(-1, 4)  # dS/dA_ij = sum_k w_k d|K_k|^2/dpos_i d_j
+    dgain = 2.0 * gain * (k2 @ wts)
+    return np.concatenate([g2 * wg.sum(2), g2 * dA, dgain[:, None], np.zeros((len(gain), 1))], axis=1)
+
+
+def _transposed_interpolation(taps: _Taps, b: np.ndarray) -> np.ndarray:
+    """``K^T b`` for each match, ``K = B P^-1`` the spline interpolation (B-spline taps ``B`` after the
+    prefilter ``P^-1``) applied to ``b : (K, 2, n)``: (K, 2, L*L) sums on a local pixel window of image 2."""
+    k, c, n = b.shape
+    ix, iy = taps.ix.reshape(k, n), taps.iy.reshape(k, n)
+    ox, oy = ix.min(axis=1, keepdims=True), iy.min(axis=1, keepdims=True)
+    side = int(max((ix - ox).max(), (iy - oy).max())) + 4
+    base = (np.arange(k)[:, None] * side * side + (iy - oy) * side + (ix - ox)).reshape(-1)  # (K*n,)
+    keys = ((np.arange(4)[:, None] * side + np.arange(4)[None, :]).reshape(16, 1) + base[None, :]).ravel()
+    w = (taps.wy[:, None, :] * taps.wx[None, :, :]).reshape(16, k * n)  # [row * 4 + col, m]
+    m = len(PREFILTER)
+    q = np.arange(side)
+    toeplitz = np.zeros((side + m - 1, side))  # the prefilter as a matrix, zero outside the window
+    toeplitz[q[None, :] + np.arange(m)[:, None], q[None, :]] = PREFILTER[:, None]
+    out = np.empty((k, c, (side + m - 1) ** 2))
+    for col in range(c):
+        contrib = (w * b[:, col].reshape(1, -1)).ravel()
+        bt = np.bincount(keys, weights=contrib, minlength=k * side * side).reshape(k, side, side)  # B^T b
+        out[:, col] = (toeplitz @ bt @ toeplitz.T).reshape(k, -1)  # P^-T B^T b (P symmetric)
+    return out
+
+
+def _covariance(Jt: np.ndarray, N: np.ndarray, d: np.ndarray, wts: np.ndarray, r: np.ndarray, taps: _Taps,
+                gain: np.ndarray, mode: str) -> tuple[np.ndarray, np.ndarray]:
+    """(K, 2, 2) covariance of x2 and (K,) noise standard deviation (grey levels), see the module docstring."""
+    n = r.shape[1]
+    if mode == "white":
+        s02 = (r * r) @ wts / (n - N_PARAMS)
+        return s02[:, None, None] * np.linalg.inv(N)[:, :2, :2], np.sqrt(s02)
+    k2, _ = _noise_factors(taps, r.shape)
+    var = _noise_variance(r, k2, gain)
+    # N of the noise-free Jacobian: N minus the noise's expected share (errors in variables); where
+    # that is not positive definite (noise comparable to the texture, a poor fit) N itself
+    N0 = N - var[:, None, None] * _gradient_noise_normal(taps, d, gain, wts)
+    Ninv = np.linalg.inv(np.where(_well_conditioned(N0)[:, None, None], N0, N))
+    b = (Ninv[:, :2, :] @ Jt) * wts  # (K, 2, n): dx2 = b r
+    kb = _transposed_interpolation(taps, b)
+    cov = b @ b.transpose(0, 2, 1) + (gain * gain)[:, None, None] * (kb @ kb.transpose(0, 2, 1))
+    return var[:, None, None] * cov, np.sqrt(var)
+
+
+def _well_conditioned(N: np.ndarray, limit: float = 1e-12) -> np.ndarray:
+    """(K,) the symmetric (K, 8, 8) matrices have ``lambda_min / lambda_max > limit`` after Jacobi
+    scaling (so they are positive definite)."""
+    diag = np.einsum("kii->ki", N)
+    s = 1.0 / np.sqrt(np.where(diag > 0, diag, 1.0))
+    ev = np.linalg.eigvalsh(N * s[:, :, None] * s[:, None, :])
+    return (diag > 0).all(axis=1) & (ev[:, 0] > limit * ev[:, -1])
+
+
+def _largest_eigenvalue(cov: np.ndarray) -> np.ndarray:
+    """(K,) largest eigenvalue of symmetric (K, 2, 2) matrices."""
+    a, b, c = cov[:, 0, 0], cov[:, 0, 1], cov[:, 1, 1]
+    return 0.5 * (a + c) + np.sqrt(0.25 * (a - c) ** 2 + b * b)
+
+
+@dataclass
+class _State:
+    """Mutable per-match state of the iteration (N matches)."""
+
+    x2: np.ndarray
+    A: np.ndarray
+    gain: np.ndarray
+    offset: np.ndarray
+    iterations: np.ndarray
+    converged: np.ndarray
+    ccc: np.ndarray
+    cov: np.ndarray
+    noise: np.ndarray
+
+
+def _initial_state(x2: np.ndarray, A: np.ndarray) -> _State:
+    """State of N matches before the iteration (gain 1, offset 0, nothing converged)."""
+    n = len(x2)
+    return _State(x2=x2.copy(), A=A, gain=np.ones(n), offset=np.zeros(n), iterations=np.zeros(n, dtype=np.intp),
+                  converged=np.zeros(n, dtype=bool), ccc=np.full(n, np.nan), cov=np.full((n, 2, 2), np.nan),
+                  noise=np.full(n, np.nan))
+
+
+def _start_radiometry(state: _State, idx: np.ndarray, coeffs2: np.ndarray, template: np.ndarray,
+                      d_all: np.ndarray) -> np.ndarray:
+    """Gain and offset of the matches ``idx`` from the moments of template and initial patch; returns
+    the indices whose initial patch lies inside image 2."""
+    _, values, _, inside = _sample(coeffs2, state.x2[idx], state.A[idx], d_all[idx])
+    s_t, s_v = template[idx].std(axis=1), values.std(axis=1)
+    state.gain[idx] = np.where(s_v > 0, s_t / np.where(s_v > 0, s_v, 1.0), 1.0)
+    state.offset[idx] = template[idx].mean(axis=1) - state.gain[idx] * values.mean(axis=1)
+    return idx[inside]
+
+
+def _sample(coeffs2: np.ndarray, x2: np.ndarray, A: np.ndarray, d: np.ndarray):
+    """Spline samples of image 2 (coefficients ``coeffs2``) at ``x2 + A d`` (``d : (K, 2, n)``): taps,
+    values (K, n), gradients (K, 2, n), inside (K,)."""
+    k, _, n = d.shape
+    pos = x2[:, :, None] + A @ d
+    taps, inside = _taps(pos[:, 0].ravel(), pos[:, 1].ravel(), coeffs2.shape)
+    values, gx, gy = _gather(coeffs2, taps)
+    grad = np.stack([gx.reshape(k, n), gy.reshape(k, n)], axis=1)
+    return taps, values.reshape(k, n), grad, inside.reshape(k, n).all(axis=1)
+
+
+def _iterate(state: _State, active: np.ndarray, it: int, coeffs2: np.ndarray, template: np.ndarray,
+             d_all: np.ndarray, x2_start: np.ndarray, wts: np.ndarray, opt: LsmOptions) -> np.ndarray:
+    """One Gauss-Newton step of the matches ``active`` (indices); finalizes the converged ones in
+    ``state`` and returns the indices still active."""
+    d, gain = d_all[active], state.gain[active]
+    taps, values, grad, inside = _sample(coeffs2, state.x2[active], state.A[active], d)
+    Jt = _jacobian(grad, values, d, gain)
+    r = template[active] - (gain[:, None] * values + state.offset[active, None])
+    JtW = Jt * wts
+    N = JtW @ Jt.transpose(0, 2, 1)
+    rhs = (JtW @ r[..., None])[..., 0]
+    if opt.noise_model == "interpolation":  # gradient of the noise-corrected cost, see the module docstring
+        k2, dk2 = _noise_factors(taps, r.shape)
+        rhs += 0.5 * _noise_variance(r, k2, gain)[:, None] * _noise_gradient(k2, dk2, d, gain, wts)
+    cond_ok = _well_conditioned(N)
+    step = np.linalg.solve(np.where(cond_ok[:, None, None], N, np.eye(N_PARAMS)), rhs[..., None])[..., 0]
+    state.x2[active] += step[:, :2]
+    state.A[active] += step[:, 2:6].reshape(-1, 2, 2)
+    state.gain[active] += step[:, 6]
+    state.offset[active] += step[:, 7]
+    state.iterations[active] = it + 1
+
+    lo, hi = opt.scale_range
+    max_shift = float(opt.radius) if opt.max_shift is None else opt.max_shift
+    sv = np.linalg.svd(state.A[active], compute_uv=False)
+    bad = (~inside | ~cond_ok | ~np.isfinite(step).all(axis=1) | (state.gain[active] <= 0)
+           | (np.linalg.norm(state.x2[active] - x2_start[active], axis=1) > max_shift)
+           | (np.linalg.det(state.A[active]) <= 0) | (sv[:, 0] > hi) | (sv[:, 1] < lo))
+    moved = np.linalg.norm(step[:, :2], axis=1) + opt.radius * np.linalg.norm(step[:, 2:6], axis=1)
+    done = ~bad & (moved < opt.tolerance)
+    if done.any():  # the step was below the tolerance: the statistics of this evaluation are final
+        idx = active[done]
+        state.converged[idx] = True
+        state.cov[idx], state.noise[idx] = _covariance(Jt[done], N[done], d[done], wts, r[done],
+                                                       taps.rows(done, len(wts)), gain[done], opt.noise_model)
+        state.ccc[idx] = _pearson(template[idx], values[done])
+    return active[~bad & ~done]
+
+
+def least_squares_match(image1: np.ndarray, image2: np.ndarray, x1: np.ndarray, x2: np.ndarray,
+                        A: np.ndarray | None = None, options: LsmOptions | None = None) -> LsmResult:
+    """Affine least-squares matching of all pairs ``(x1[k], x2[k])`` at once.
+
+    Parameters
+    ----------
+    image1, image2 : (H, W) float64 grey images in [0, 1] (the same pyramid level)
+    x1 : (N, 2) pixels, template centres in image 1 (fixed)
+    x2 : (N, 2) pixels, approximate positions of ``x1`` in image 2
+    A : (N, 2, 2) approximate linear parts of the affine image 1 -> image 2 (identity when omitted;
+        from rotation-normalized correlation use :func:`matching.correlation.initial_affine`)
+    options : :class:`LsmOptions`
+
+    Returns
+    -------
+    :class:`LsmResult`. ``x2``, ``A``, ``gain``, ``offset`` are the last iterate (meaningless where
+    ``converged`` is False); ``ccc``, ``cov``, ``sigma``, ``noise`` are NaN where not converged.
+    """
+    opt = options or LsmOptions()
+    if not isinstance(opt, LsmOptions):
+        raise ValueError(f"options: expected LsmOptions, got {type(opt).__name__}")
+    img1, img2 = _as_image("image1", image1), _as_image("image2", image2)
+    p1, p2 = as_points("x1", x1), as_points("x2", x2)
+    same_length(("x1", "x2"), p1, p2)
+    wts = _weights(opt)
+    template, d_all, ok_template = _template(img1, p1, opt.radius)
+    coeffs2 = spline_coefficients(img2)
+    state = _initial_state(p2, _as_affines(A, len(p1)))
+    candidates = np.flatnonzero(ok_template)
+    for start in range(0, len(candidates), opt.block_size):  # blocks keep the arrays in cache
+        active = _start_radiometry(state, candidates[start:start + opt.block_size], coeffs2, template, d_all)
+        for it in range(opt.max_iterations):
+            if active.size == 0:
+                break
+            active = _iterate(state, active, it, coeffs2, template, d_all, p2, wts, opt)
+
+    sigma = np.sqrt(np.maximum(_largest_eigenvalue(np.where(state.converged[:, None, None], state.cov, 0.0)), 0.0))
+    sigma[~state.converged] = np.nan
+    success = (state.converged & (np.nan_to_num(state.ccc, nan=-2.0) >= opt.ccc_min)
+               & (np.nan_to_num(sigma, nan=np.inf) <= opt.max_sigma))
+    return LsmResult(x2=state.x2, A=state.A, gain=state.gain, offset=state.offset, ccc=state.ccc, cov=state.cov,
+                     sigma=sigma, noise=state.noise, iterations=state.iterations, converged=state.converged,
+                     success=success)
