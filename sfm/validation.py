@@ -58,3 +58,20 @@ def in_range(name: str, value: float, lo: float, hi: float, *, lo_open: bool = F
         lb, rb = ("(" if lo_open else "["), (")" if hi_open else "]")
         raise ValueError(f"{name}: must be in {lb}{lo}, {hi}{rb}, got {value!r}")
     return v
+
+
+def at_least(name: str, value, minimum: float) -> float:
+    """A finite number >= ``minimum`` (ints stay ints)."""
+    try:
+        ok = np.isfinite(value) and value >= minimum
+    except TypeError:
+        ok = False
+    if not ok:
+        raise ValueError(f"{name}: must be >= {minimum}, got {value!r}")
+    return value
+
+
+def check_fields_at_least(obj, minimum: float, *names: str) -> None:
+    """:func:`at_least` for several fields of an options object."""
+    for name in names:
+        at_least(name, getattr(obj, name), minimum)

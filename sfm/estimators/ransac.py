@@ -19,7 +19,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from sfm.validation import in_range, positive
+from sfm.validation import check_fields_at_least, in_range, positive
 
 
 @dataclass(frozen=True)
@@ -61,22 +61,10 @@ class RansacOptions:
     def __post_init__(self) -> None:
         positive("max_error", self.max_error)
         in_range("confidence", self.confidence, 0.0, 1.0, lo_open=True, hi_open=True)
-        if int(self.min_trials) < 0:
-            raise ValueError(f"min_trials: must be >= 0, got {self.min_trials}")
+        check_fields_at_least(self, 0, "min_trials", "min_inliers", "preemptive_points")
+        check_fields_at_least(self, 1, "batch_size", "lo_max_rounds", "trials_multiplier", "preemptive_keep")
         if int(self.max_trials) < max(1, int(self.min_trials)):
             raise ValueError(f"max_trials: must be >= max(1, min_trials), got {self.max_trials}")
-        if int(self.batch_size) < 1:
-            raise ValueError(f"batch_size: must be >= 1, got {self.batch_size}")
-        if int(self.lo_max_rounds) < 1:
-            raise ValueError(f"lo_max_rounds: must be >= 1, got {self.lo_max_rounds}")
-        if not float(self.trials_multiplier) >= 1.0:
-            raise ValueError(f"trials_multiplier: must be >= 1, got {self.trials_multiplier}")
-        if int(self.min_inliers) < 0:
-            raise ValueError(f"min_inliers: must be >= 0, got {self.min_inliers}")
-        if int(self.preemptive_points) < 0:
-            raise ValueError(f"preemptive_points: must be >= 0, got {self.preemptive_points}")
-        if int(self.preemptive_keep) < 1:
-            raise ValueError(f"preemptive_keep: must be >= 1, got {self.preemptive_keep}")
 
 
 class Estimator(Protocol):

@@ -26,7 +26,7 @@ from sfm.estimators.relative_pose import EssentialEstimator, refine_relative_pos
 from sfm.geometry.camera import Camera
 from sfm.geometry.essential import essential_from_pose, homogeneous, sampson_error
 from sfm.geometry.rigid import Rigid3
-from sfm.validation import as_points, in_range, positive, same_length
+from sfm.validation import as_points, check_fields_at_least, in_range, positive, same_length
 
 log = logging.getLogger("sfm")
 
@@ -101,17 +101,12 @@ class TwoViewOptions:
     def __post_init__(self) -> None:
         positive("max_error_px", self.max_error_px)
         in_range("confidence", self.confidence, 0.0, 1.0, lo_open=True, hi_open=True)
-        if int(self.preemptive_points) < 0:
-            raise ValueError(f"preemptive_points: must be >= 0, got {self.preemptive_points}")
-        for name in ("max_trials", "homography_max_trials", "homography_max_points", "min_inliers",
-                     "refine_robust_points"):
-            if int(getattr(self, name)) < 1:
-                raise ValueError(f"{name}: must be >= 1, got {getattr(self, name)}")
+        check_fields_at_least(self, 0, "preemptive_points")
+        check_fields_at_least(self, 1, "max_trials", "homography_max_trials", "homography_max_points", "min_inliers",
+                              "refine_robust_points", "trials_multiplier")
         if self.noise_px is not None:
             positive("noise_px", self.noise_px)
         positive("min_noise_px", self.min_noise_px)
-        if not float(self.trials_multiplier) >= 1.0:
-            raise ValueError(f"trials_multiplier: must be >= 1, got {self.trials_multiplier}")
         positive("homography_noise_ratio", self.homography_noise_ratio)
         positive("gric_lambda3", self.gric_lambda3)
         positive("refine_window", self.refine_window)
