@@ -4,6 +4,9 @@ Subcommands
 -----------
 ``sfm two-view MATCHES --camera CAMERAS_TXT [--camera2 CAMERAS_TXT] [--max-error PX] [--seed S]``
     Relative orientation of a calibrated pair from correspondences; prints a JSON report.
+``sfm evaluate MODEL_DIR GT_DIR [--per-image]``
+    Registered images, camera-centre and rotation errors after a robust similarity alignment,
+    mean reprojection error: one JSON line.
 
 Bad input ends with a one-line message naming the file and the problem on stderr and exit
 code 2, never a traceback.
@@ -93,6 +96,35 @@ def cmd_two_view(args: argparse.Namespace) -> int:
     return 0 if result.success else 1
 
 
+def _read_model(path: Path, what: str):
+    import pycolmap
+
+    if not path.is_dir():
+        raise InputError(f"{path}: no such folder ({what})")
+    names = {p.name for p in path.iterdir()}
+    if not ({"cameras.bin", "images.bin"} <= names or {"cameras.txt", "images.txt"} <= names):
+        raise InputError(f"{path}: not a COLMAP model (no cameras and images .bin or .txt) ({what})")
+    try:
+        return pycolmap.Reconstruction(str(path))
+    except Exception as exc:  # pycolmap raises its own error types for broken files
+        raise InputError(f"{path}: cannot read the COLMAP model ({what}): {exc}") from None
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    from sfm.evaluation import evaluate_reconstruction
+
+    model = _read_model(args.model, "model")
+    gt = _read_model(args.gt, "ground truth")
+    try:
+        result = evaluate_reconstruction(model, gt)
+    except ValueError as exc:
+        raise InputError(f"{args.model}: {exc}") from None
+    if not args.per_image:
+        result.pop("per_image")
+    print(json.dumps({"model": str(args.model), "gt": str(args.gt), **result}))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="sfm", description="Photogrammetric structure from motion after H. Mayer.")
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
@@ -104,6 +136,11 @@ def build_parser() -> argparse.ArgumentParser:
     tv.add_argument("--max-error", type=float, default=1.0, help="inlier threshold, pixels (default 1)")
     tv.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     tv.set_defaults(func=cmd_two_view)
+    ev = sub.add_parser("evaluate", help="camera errors of a COLMAP model against a reference model (JSON line)")
+    ev.add_argument("model", type=Path, help="COLMAP model folder (binary or text)")
+    ev.add_argument("gt", type=Path, help="reference COLMAP model folder; images are matched by file name")
+    ev.add_argument("--per-image", action="store_true", help="also print the errors of every image")
+    ev.set_defaults(func=cmd_evaluate)
     return parser
 
 

@@ -1,0 +1,151 @@
+"""Evaluation of a reconstruction against a reference: robust similarity alignment and errors.
+
+The alignment maps the model's world frame to the reference's, ``x_ref = s R x_model + t``,
+estimated from the camera centres of the images both have (matched by file name): least
+median of squares over three-centre samples (Umeyama's closed form, batched), then least
+squares on the centres within 3 robust standard deviations, twice.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+
+import numpy as np
+
+from sfm.conventions import make_rng
+from sfm.geometry.rigid import Rigid3, rotation_angle_deg
+from sfm.validation import as_points, same_length
+
+
+@dataclass(frozen=True)
+class Similarity:
+    """``x_b = scale * rotation @ x_a + translation`` (``b_from_a``)."""
+
+    scale: float
+    rotation: np.ndarray
+    translation: np.ndarray
+
+    def apply(self, x: np.ndarray) -> np.ndarray:
+        """Points ``(N, 3)`` of frame a in frame b."""
+        return self.scale * np.asarray(x, dtype=np.float64) @ self.rotation.T + self.translation
+
+    def transform_pose(self, cam_from_a: Rigid3) -> Rigid3:
+        """``cam_from_b`` of a camera given as ``cam_from_a`` (the scale goes into the translation)."""
+        R = cam_from_a.rotation @ self.rotation.T
+        t = self.scale * cam_from_a.translation - R @ self.translation
+        return Rigid3(R, t)
+
+
+def umeyama(src: np.ndarray, dst: np.ndarray, with_scale: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Least-squares similarities ``dst ~ s R src + t`` for stacks of point sets (Umeyama 1991).
+
+    Parameters
+    ----------
+    src, dst : (..., N, 3) corresponding points
+    with_scale : estimate the scale (else 1)
+
+    Returns
+    -------
+    s : (...,), R : (..., 3, 3), t : (..., 3)
+    """
+    mu_s, mu_d = src.mean(axis=-2), dst.mean(axis=-2)
+    a, b = src - mu_s[..., None, :], dst - mu_d[..., None, :]
+    cov = np.swapaxes(b, -1, -2) @ a / src.shape[-2]
+    U, S, Vt = np.linalg.svd(cov)
+    d = np.sign(np.linalg.det(U @ Vt))
+    D = np.ones(S.shape)
+    D[..., 2] = d
+    R = (U * D[..., None, :]) @ Vt
+    var = np.mean(np.sum(a * a, axis=-1), axis=-1)
+    s = np.where(var > 0, np.sum(S * D, axis=-1) / np.where(var > 0, var, 1.0), 1.0) if with_scale else np.ones(var.shape)
+    t = mu_d - s[..., None] * np.einsum("...ij,...j->...i", R, mu_s)
+    return s, R, t
+
+
+def align_centers(src: np.ndarray, dst: np.ndarray, rng: np.random.Generator | int | None = 0,
+                  max_samples: int = 2000) -> tuple[Similarity, np.ndarray]:
+    """Robust similarity from camera centres ``src`` (model) to ``dst`` (reference).
+
+    Parameters
+    ----------
+    src, dst : (N, 3) centres, N >= 3, not all on one line
+    rng : seeds the sampling when there are more than ``max_samples`` triples
+    max_samples : every triple is tried when there are at most this many
+
+    Returns
+    -------
+    similarity : Similarity ``ref_from_model``
+    inliers : (N,) bool, the centres used in the final least-squares fit
+    """
+    src = as_points("src", src, 3, 3)
+    dst = as_points("dst", dst, 3, 3)
+    same_length(("src", "dst"), src, dst)
+    n = len(src)
+    triples = list(itertools.combinations(range(n), 3))
+    if len(triples) > max_samples:
+        gen = make_rng(rng)
+        triples = [tuple(gen.choice(n, 3, replace=False)) for _ in range(max_samples)]
+    idx = np.array(triples)
+    s, R, t = umeyama(src[idx], dst[idx])
+    pred = s[:, None, None] * np.einsum("kij,nj->kni", R, src) + t[:, None, :]
+    res = np.linalg.norm(pred - dst[None], axis=2)
+    ok = np.isfinite(res).all(axis=1) & (s > 0)
+    if not ok.any():
+        raise ValueError("src: the camera centres are degenerate (coincident or collinear)")
+    med = np.where(ok, np.median(res, axis=1), np.inf)
+    k = int(np.argmin(med))
+    sim = Similarity(float(s[k]), R[k], t[k])
+    inliers = np.ones(n, bool)
+    for _ in range(2):
+        r = np.linalg.norm(sim.apply(src) - dst, axis=1)
+        scale = 1.4826 * float(np.median(r))
+        spread = float(np.linalg.norm(dst - dst.mean(axis=0), axis=1).mean())
+        inliers = r <= max(3.0 * scale, 1e-9 * spread)
+        if inliers.sum() < 3:
+            break
+        s1, R1, t1 = umeyama(src[inliers], dst[inliers])
+        sim = Similarity(float(s1), R1, t1)
+    return sim, inliers
+
+
+def evaluate_poses(model: dict[str, Rigid3], reference: dict[str, Rigid3], rng=0) -> dict:
+    """Errors of the camera poses ``model`` (name -> cam_from_world) against ``reference``.
+
+    Returns a JSON-ready dict: common images, alignment, camera-centre errors (reference
+    units) and rotation errors (degrees) after the robust similarity alignment.
+    """
+    names = sorted(set(model) & set(reference))
+    if len(names) < 3:
+        raise ValueError(f"model: {len(names)} image(s) in common with the reference, at least 3 are needed to align")
+    src = np.array([model[k].center for k in names])
+    dst = np.array([reference[k].center for k in names])
+    sim, inliers = align_centers(src, dst, rng)
+    pos = np.linalg.norm(sim.apply(src) - dst, axis=1)
+    rot = np.array([rotation_angle_deg(sim.transform_pose(model[k]).rotation, reference[k].rotation) for k in names])
+    return {
+        "common": len(names),
+        "pos_err_median": float(np.median(pos)), "pos_err_max": float(pos.max()),
+        "rot_err_median_deg": float(np.median(rot)), "rot_err_max_deg": float(rot.max()),
+        "alignment": {"scale": sim.scale, "inliers": int(inliers.sum())},
+        "per_image": {k: {"pos_err": float(p), "rot_err_deg": float(r)} for k, p, r in zip(names, pos, rot)},
+    }
+
+
+def poses_of(reconstruction) -> dict[str, Rigid3]:
+    """name -> cam_from_world of the registered images of a ``pycolmap.Reconstruction``."""
+    out = {}
+    for image in reconstruction.images.values():
+        if image.has_pose:
+            out[image.name] = Rigid3.from_pycolmap(image.cam_from_world())
+    return out
+
+
+def evaluate_reconstruction(model, reference, rng=0) -> dict:
+    """:func:`evaluate_poses` for two ``pycolmap.Reconstruction`` plus counts and reprojection error."""
+    poses = poses_of(model)
+    ref = poses_of(reference)
+    result = {"registered": len(set(poses) & set(ref)), "images": len(ref), "points3D": int(model.num_points3D()),
+              "mean_reproj_px": float(model.compute_mean_reprojection_error()) if model.num_points3D() else None}
+    result.update(evaluate_poses(poses, ref, rng))
+    return result
