@@ -21,7 +21,6 @@ coefficients ``(k1, k2, p1, p2)`` it has, the others are zero.
 from __future__ import annotations
 
 import os
-import tempfile
 from dataclasses import dataclass, field
 from numbers import Integral
 from pathlib import Path
@@ -29,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from sfm.conventions import COLMAP_PIXEL_OFFSET
+from sfm.io_utils import write_text_atomic
 from sfm.validation import as_matrix, as_points, positive
 
 #: model name -> parameter names, in COLMAP's order.
@@ -576,15 +576,4 @@ def write_cameras_txt(path: str | os.PathLike, cameras: dict[int, Camera]) -> No
             raise ValueError(f"cameras: key {key!r} differs from camera_id {cam.camera_id}")
     text = _CAMERAS_HEADER + f"# Number of cameras: {len(cameras)}\n"
     text += "".join(_format_camera_line(cameras[k]) for k in sorted(cameras))
-    target = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, target)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
+    write_text_atomic(path, text)
