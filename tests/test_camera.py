@@ -17,8 +17,9 @@ from sfm.geometry.camera import CAMERA_MODELS, Camera, read_cameras_txt, write_c
 MODELS = tuple(CAMERA_MODELS)
 DISTORTED_MODELS = ("SIMPLE_RADIAL", "RADIAL", "OPENCV")
 SEEDS = range(6)
-LUND_DOOR = Path("/work/shared/datasets/gtsfm_lund_door/cameras.txt")
-FOUNTAIN = Path("/work/shared/datasets/strecha_fountain-P11/cameras.txt")
+# copies of ../shared/datasets/{gtsfm_lund_door,strecha_fountain-P11}/cameras.txt
+LUND_DOOR = Path(__file__).parent / "data" / "cameras_lund_door.txt"
+FOUNTAIN = Path(__file__).parent / "data" / "cameras_fountain.txt"
 SIZES = ((640, 480), (1296, 1936), (3072, 2048), (1000, 1000))
 
 

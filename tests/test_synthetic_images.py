@@ -21,18 +21,11 @@ from matching.synthetic_images import (
     similarity_transform,
 )
 
-#: A real photograph for the optional natural-texture test (not needed elsewhere).
-REAL_IMAGE = Path("/work/shared/datasets/strecha_fountain-P11/images/0000.jpg")
+#: A real photograph (the bundled sample) for the natural-texture test.
+REAL_IMAGE = Path(__file__).resolve().parents[1] / "datasets" / "fountain_sample" / "images" / "0002.jpg"
 
 SHAPE = (96, 128)
 EXTENT = (-32.0, -32.0, 160.0, 128.0)
-
-
-def shared_file(path: Path) -> Path:
-    """``path`` under /work/shared, or skip the test when that folder is not there (e.g. in CI)."""
-    if not path.is_file():
-        pytest.skip(f"{path} is not available")
-    return path
 
 
 @pytest.fixture(scope="module")
@@ -180,8 +173,8 @@ def test_raster_texture_maps_pixel_centres():
 def test_real_texture_pair():
     from matching.image_io import load_image
 
-    gray = load_image(shared_file(REAL_IMAGE)).gray[512:1536, 1024:2048]
-    tex = RasterTexture.from_image(gray, 4.0)
+    gray = load_image(REAL_IMAGE).gray[100:612, 256:768]
+    tex = RasterTexture.from_image(gray, 2.0)
     t = similarity_transform((127.5, 127.5), 20.0, 0.9)
     pair = make_pair(tex, (256, 256), t)
     x1 = pixel_grid((256, 256))
