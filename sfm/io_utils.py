@@ -24,6 +24,9 @@ def _umask() -> int:
 def atomic_path(path: str | os.PathLike, *, directory: bool = False) -> Iterator[Path]:
     """Yield a temporary path beside ``path``; on success it is renamed to ``path``.
 
+    The temporary name ends with ``path``'s own suffix (writers that choose the format by the
+    extension, like Open3D's, see the right one).
+
     With ``directory=True`` the temporary path is a fresh folder that replaces ``path`` (an
     existing folder of that name is removed only once the new one is complete). On an
     exception the temporary file or folder is removed and ``path`` is left as it was.
@@ -34,7 +37,7 @@ def atomic_path(path: str | os.PathLike, *, directory: bool = False) -> Iterator
         tmp = Path(tempfile.mkdtemp(dir=target.parent, prefix=f".{target.name}.", suffix=".tmp"))
         os.chmod(tmp, 0o777 & ~_umask())
     else:
-        fd, name = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.", suffix=".tmp")
+        fd, name = tempfile.mkstemp(dir=target.parent, prefix=f".{target.stem}.tmp-", suffix=target.suffix)
         os.close(fd)
         tmp = Path(name)
         os.chmod(tmp, 0o666 & ~_umask())
