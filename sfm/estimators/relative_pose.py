@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from sfm.estimators.five_point import five_point
-from sfm.estimators.losses import CauchyLoss, TrivialLoss
+from sfm.estimators.losses import check_loss, evaluate_loss
 from sfm.geometry.essential import homogeneous, pose_candidates, pose_from_essential, sampson_error
 from sfm.geometry.rigid import Rigid3, skew
 
@@ -143,7 +143,7 @@ class RefineResult:
 
 
 def refine_relative_pose(pose: Rigid3, x1: np.ndarray, x2: np.ndarray, focal1=1.0, focal2=1.0, *,
-                         loss_scale: float | None = None, loss=None, max_iterations: int = 20,
+                         loss: str = "trivial", loss_scale: float = 1.0, max_iterations: int = 20,
                          tolerance: float = 1e-10) -> RefineResult:
     """Levenberg-Marquardt on the Sampson errors (pixels) of the given correspondences.
 
@@ -152,9 +152,8 @@ def refine_relative_pose(pose: Rigid3, x1: np.ndarray, x2: np.ndarray, focal1=1.
     pose : starting cam2_from_cam1 (its translation is normalized)
     x1, x2 : (N, 2) normalized coordinates, N >= 5
     focal1, focal2 : focal lengths in pixels
-    loss_scale : if given, a Cauchy loss ``s^2 log(1 + r^2 / s^2)`` with this scale in pixels
-        (iteratively reweighted); otherwise least squares
-    loss : a loss of :mod:`sfm.estimators.losses` (overrides ``loss_scale``)
+    loss, loss_scale : a loss of :mod:`sfm.estimators.losses` (``"trivial"`` is least squares)
+        and its scale in pixels; robust losses are iteratively reweighted
     max_iterations : LM iterations
     tolerance : stop when the relative decrease of the cost is below this, or the step is
         below ``tolerance`` (radians and unit-sphere units)
@@ -163,11 +162,10 @@ def refine_relative_pose(pose: Rigid3, x1: np.ndarray, x2: np.ndarray, focal1=1.
     -------
     :class:`RefineResult` with the cost ``0.5 * sum(rho(r^2))``.
     """
-    if loss is None:
-        loss = TrivialLoss() if loss_scale is None else CauchyLoss(loss_scale)
+    check_loss(loss, loss_scale)
 
     def cost_of(r: np.ndarray) -> float:
-        return 0.5 * float(loss.rho(r * r).sum())
+        return 0.5 * float(evaluate_loss(loss, loss_scale, r * r)[0].sum())
 
     R, t = pose.rotation, pose.translation / np.linalg.norm(pose.translation)
     h1, h2 = homogeneous(x1), homogeneous(x2)
@@ -178,7 +176,7 @@ def refine_relative_pose(pose: Rigid3, x1: np.ndarray, x2: np.ndarray, focal1=1.
     lam = 1e-4
     it = 0
     for it in range(1, max_iterations + 1):
-        w = loss.weight(r * r)
+        w = evaluate_loss(loss, loss_scale, r * r)[1]
         Jw = J * w[:, None]
         H = J.T @ Jw
         g = Jw.T @ r

@@ -19,7 +19,6 @@ import numpy as np
 
 from sfm.conventions import make_rng
 from sfm.estimators.gric import MODEL_DIMENSIONS, gric
-from sfm.estimators.losses import CauchyLoss, TrivialLoss
 from sfm.estimators.homography import HomographyEstimator, homography_dlt, homography_sampson_sq
 from sfm.estimators.ransac import RansacOptions, ransac
 from sfm.estimators.relative_pose import EssentialEstimator, refine_relative_pose
@@ -236,9 +235,10 @@ def estimate_two_view(x1: np.ndarray, x2: np.ndarray, camera1: Camera, camera2: 
     # threshold on the RANSAC model does; least squares on those inliers gives the estimate
     r_e = sampson_error(essential_from_pose(pose), est.x1, est.x2, f1, f2)
     near = np.abs(r_e) < options.refine_window * options.max_error_px
-    loss = CauchyLoss(options.refine_loss_scale * options.max_error_px) if options.refine_loss == "cauchy" else TrivialLoss()
+    loss = "cauchy" if options.refine_loss == "cauchy" else "trivial"
+    loss_scale = options.refine_loss_scale * options.max_error_px
     spread = EssentialEstimator._spread(near, options.refine_robust_points)
-    pose = refine_relative_pose(pose, est.x1[spread], est.x2[spread], f1, f2, loss=loss,
+    pose = refine_relative_pose(pose, est.x1[spread], est.x2[spread], f1, f2, loss=loss, loss_scale=loss_scale,
                                 tolerance=options.refine_tolerance, max_iterations=30).pose
     r_e = sampson_error(essential_from_pose(pose), est.x1, est.x2, f1, f2)
     inl = np.abs(r_e) < options.max_error_px
