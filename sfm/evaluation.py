@@ -1,9 +1,12 @@
 """Evaluation of a reconstruction against a reference: robust similarity alignment and errors.
 
 The alignment maps the model's world frame to the reference's, ``x_ref = s R x_model + t``,
-estimated from the camera centres of the images both have (matched by file name): least
-median of squares over three-centre samples (Umeyama's closed form, batched), then least
-squares on the centres within 3 robust standard deviations, twice.
+estimated from the cameras of the images both have (matched by file name): least median of
+squares over three-centre samples (Umeyama's closed form, batched), then least squares on the
+centres within 3 robust standard deviations, twice (:func:`align_centers`). The rotation is then
+taken from the cameras' rotations of those inliers (their chordal mean of ``R_ref^T R_model``),
+and scale and translation again from the centres: along a sequence the centres lie close to a
+line or a plane, which leaves the rotation about it weakly determined by the centres alone.
 """
 
 from __future__ import annotations
@@ -109,6 +112,20 @@ def align_centers(src: np.ndarray, dst: np.ndarray, rng: np.random.Generator | i
     return sim, inliers
 
 
+def _rotation_from_cameras(sim: Similarity, model: list[Rigid3], reference: list[Rigid3], src: np.ndarray,
+                           dst: np.ndarray, inliers: np.ndarray) -> Similarity:
+    """The similarity with its rotation from the inlier cameras' rotations, scale and shift from their centres."""
+    idx = np.flatnonzero(inliers)
+    M = sum(reference[i].rotation.T @ model[i].rotation for i in idx)
+    U, _, Vt = np.linalg.svd(M)
+    R = U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt
+    a = src[idx] - src[idx].mean(axis=0)
+    b = dst[idx] - dst[idx].mean(axis=0)
+    denom = float((a * a).sum())
+    scale = float(((a @ R.T) * b).sum() / denom) if denom > 0 else sim.scale
+    return Similarity(scale, R, dst[idx].mean(axis=0) - scale * R @ src[idx].mean(axis=0))
+
+
 def evaluate_poses(model: dict[str, Rigid3], reference: dict[str, Rigid3], rng=0) -> dict:
     """Errors of the camera poses ``model`` (name -> cam_from_world) against ``reference``.
 
@@ -121,6 +138,7 @@ def evaluate_poses(model: dict[str, Rigid3], reference: dict[str, Rigid3], rng=0
     src = np.array([model[k].center for k in names])
     dst = np.array([reference[k].center for k in names])
     sim, inliers = align_centers(src, dst, rng)
+    sim = _rotation_from_cameras(sim, [model[k] for k in names], [reference[k] for k in names], src, dst, inliers)
     pos = np.linalg.norm(sim.apply(src) - dst, axis=1)
     rot = np.array([rotation_angle_deg(sim.transform_pose(model[k]).rotation, reference[k].rotation) for k in names])
     return {

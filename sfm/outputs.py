@@ -59,6 +59,7 @@ def to_colmap_model(problem: BundleProblem, image_names: Sequence[str], colors: 
             raise ValueError(f"colors: expected shape ({problem.n_points}, 3), got {colors.shape}")
         for p in range(problem.n_points):
             rec.points3D[p + 1].color = colors[p]
+    rec.update_point_3d_errors()
     return rec
 
 

@@ -59,10 +59,8 @@ def test_two_wrong_cameras_do_not_spoil_the_alignment():
     errs = sorted(v["pos_err"] for v in res["per_image"].values())
     # the noise of 1e-3 in model units is 2e-3 in reference units per axis
     assert 1e-4 < res["pos_err_median"] < 1e-2 and errs[-1] > 5.0
-    # agrees with a least-squares fit on the good cameras only
-    good = [k for k in ref if k not in list(model)[3:5]]
-    s, _, _ = umeyama(np.array([model[k].center for k in good]), np.array([ref[k].center for k in good]))
-    assert res["alignment"]["scale"] == pytest.approx(float(s), rel=1e-9)
+    # the good cameras fix the similarity: its scale to the noise level
+    assert res["alignment"]["scale"] == pytest.approx(2.0, rel=2e-3)
 
 
 def test_agrees_with_pycolmap_alignment():
@@ -111,3 +109,14 @@ def test_cli_evaluate_and_bad_input(tmp_path, capsys):
     other.write(str(tmp_path / "other"))
     assert main(["evaluate", str(tmp_path / "other"), str(tmp_path / "gt")]) == 2
     assert "in common" in capsys.readouterr().err
+
+
+def test_collinear_centres_take_the_rotation_from_the_cameras():
+    rng = np.random.default_rng(7)
+    ref = {f"{i:02d}.jpg": Rigid3.from_center(so3_exp(rng.normal(0, 0.2, 3)), np.array([i * 1.0, 0.0, 0.0]))
+           for i in range(8)}
+    sim = Similarity(1.5, so3_exp(np.array([0.3, 0.2, -0.4])), np.array([0.0, 2.0, 1.0]))
+    model = _moved(ref, sim, noise=1e-4, rng=rng)
+    res = evaluate_poses(model, ref)
+    # centres on a line leave the roll about it free; the cameras' rotations fix it
+    assert res["rot_err_max_deg"] < 1e-6 and 1e-6 < res["pos_err_max"] < 1e-3

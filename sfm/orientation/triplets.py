@@ -1,0 +1,497 @@
+"""Orientation of calibrated image triplets after Mayer (2008), and of a lone pair.
+
+A triplet ``(a, b, c)`` of an ordered sequence (``(i, i+1, i+2)``) is oriented as follows:
+
+1. **Two pairs.** The relative orientations ``b_from_a`` and ``c_from_a`` by the five-point
+   algorithm in RANSAC with GRIC (:func:`sfm.geometry.two_view.estimate_two_view`, or the
+   pair's own :class:`~sfm.geometry.two_view.TwoViewResult` when given), camera ``a`` fixed
+   at the identity. A pair that GRIC judges planar or rotation-only, or that fails, fails
+   the triplet with the decision and its GRIC scores.
+2. **Tracks.** Keypoints of ``a`` matched in both pairs (inliers, one to one) are the
+   *common points*; the pair ``b-c``, when given, confirms or contradicts them and completes
+   points matched in one of the pairs only (:func:`sfm.orientation.tracks.triplet_tracks`).
+3. **Relative scale.** Each pair's common points are triangulated separately in ``a``'s
+   frame with unit baselines; the length of the baseline ``a-c`` in units of ``a-b`` is the
+   median over the common points of the ratio of their distances from ``a``'s centre,
+   ``|X_ab| / |X_ac|`` (points with a triangulation angle below ``min_angle_deg`` in either
+   pair are left out).
+4. **Three-ray check.** Every three-view point is intersected from its three rays
+   (:func:`sfm.geometry.triangulation.triangulate_multiview`) and rejected when the
+   intersection is not valid (behind a camera, degenerate), when its largest reprojection
+   error exceeds ``max_reproj_px`` or its triangulation angle is below ``min_angle_deg``.
+5. **Bundle adjustment.** Robust sparse bundle adjustment of the three poses and the points
+   (:func:`sfm.orientation.block.adjust_block`; the keypoints' covariances, e.g. from LSM,
+   as weights).
+
+Gauge of the result: world = camera frame of ``a``, unit = distance between the centres of
+``a`` and ``b`` (1 before and after the bundle adjustment; see :mod:`sfm.orientation.block`).
+
+Triplets are independent: :func:`orient_triplets` runs them through any
+:class:`concurrent.futures.Executor`, each with its own generator seeded from the base seed
+and its images, so that the results do not depend on the executor or the number of workers.
+"""
+
+from __future__ import annotations
+
+import time
+from concurrent.futures import Executor
+from dataclasses import dataclass, field, replace
+from typing import Sequence
+
+import numpy as np
+
+from sfm.geometry.camera import Camera
+from sfm.geometry.rigid import Rigid3
+from sfm.geometry.triangulation import triangulate_multiview, triangulate_two_view
+from sfm.geometry.two_view import TwoViewOptions, TwoViewResult, estimate_two_view
+from sfm.orientation.block import AdjustOptions, Block, adjust_block, blas_limit, make_block
+from sfm.orientation.inputs import Keypoints, PairCorrespondences, SequenceMatches
+from sfm.orientation.tracks import one_to_one, triplet_tracks
+from sfm.validation import check_fields_at_least, positive
+
+#: Consistency factor of the median absolute deviation for a Gaussian.
+_MAD_SCALE = 1.4826
+
+
+@dataclass(frozen=True)
+class TripletOptions:
+    """Options of :func:`orient_triplet` and :func:`orient_pair`.
+
+    Attributes
+    ----------
+    two_view : relative orientation of each pair (``max_error_px`` should be about 3 times the
+        noise of the matches; the default 1 px suits LSM matches)
+    min_common_points : fewer common points (keypoints of ``a`` matched in both pairs) with a
+        usable scale ratio than this fail the triplet
+    max_reproj_px : the three-ray check rejects a point whose largest reprojection error
+        exceeds this, pixels (also the two-view check of :func:`orient_pair`)
+    min_angle_deg : ... or whose triangulation angle is below this, degrees
+    min_points : fewer points than this after the check or after the bundle adjustment fail it
+    adjust : the robust bundle adjustment
+    seed : base seed; triplet ``(a, b, c)`` draws from ``default_rng([seed, a, b, c])``
+    blas_threads : BLAS threads during :func:`orient_triplets` (None: leave as they are)
+    """
+
+    two_view: TwoViewOptions = field(default_factory=TwoViewOptions)
+    min_common_points: int = 20
+    max_reproj_px: float = 3.0
+    min_angle_deg: float = 1.0
+    min_points: int = 20
+    adjust: AdjustOptions = field(default_factory=AdjustOptions)
+    seed: int = 0
+    blas_threads: int | None = 1
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.two_view, TwoViewOptions):
+            raise ValueError(f"two_view: expected TwoViewOptions, got {type(self.two_view).__name__}")
+        if not isinstance(self.adjust, AdjustOptions):
+            raise ValueError(f"adjust: expected AdjustOptions, got {type(self.adjust).__name__}")
+        check_fields_at_least(self, 1, "min_common_points", "min_points")
+        check_fields_at_least(self, 0, "seed", "min_angle_deg")
+        positive("max_reproj_px", self.max_reproj_px)
+
+
+@dataclass(frozen=True, eq=False)
+class TripletInput:
+    """Everything one triplet ``a < b < c`` needs (picklable, for process pools).
+
+    Attributes
+    ----------
+    images : (a, b, c) global image indices
+    cameras : their cameras
+    keypoints : their keypoint tables
+    pair_ab, pair_ac : the correspondences of (a, b) and (a, c), or None when not matched
+    pair_bc : the correspondences of (b, c), or None
+    """
+
+    images: tuple[int, int, int]
+    cameras: tuple[Camera, Camera, Camera]
+    keypoints: tuple[Keypoints, Keypoints, Keypoints]
+    pair_ab: PairCorrespondences | None
+    pair_ac: PairCorrespondences | None
+    pair_bc: PairCorrespondences | None = None
+
+    def __post_init__(self) -> None:
+        images = tuple(int(v) for v in self.images)
+        if len(images) != 3 or not images[0] < images[1] < images[2]:
+            raise ValueError(f"images: expected three increasing indices (a, b, c), got {self.images!r}")
+        if len(self.cameras) != 3 or not all(isinstance(c, Camera) for c in self.cameras):
+            raise ValueError("cameras: expected three Camera objects")
+        if len(self.keypoints) != 3 or not all(isinstance(k, Keypoints) for k in self.keypoints):
+            raise ValueError("keypoints: expected three Keypoints tables")
+        a, b, c = images
+        for name, expected in (("pair_ab", (a, b)), ("pair_ac", (a, c)), ("pair_bc", (b, c))):
+            pair = getattr(self, name)
+            if pair is not None and (not isinstance(pair, PairCorrespondences) or pair.images != expected):
+                raise ValueError(f"{name}: expected the PairCorrespondences of images {expected} or None")
+        object.__setattr__(self, "images", images)
+        object.__setattr__(self, "cameras", tuple(self.cameras))
+        object.__setattr__(self, "keypoints", tuple(self.keypoints))
+
+
+@dataclass(frozen=True, eq=False)
+class TripletModel:
+    """The outcome of :func:`orient_triplet` (or :func:`orient_pair`, with two images).
+
+    Attributes
+    ----------
+    images : the global images, (a, b, c) or (a, b)
+    success : the triplet was oriented
+    reason : why it failed ("" on success)
+    block : the oriented :class:`~sfm.orientation.block.Block` (poses, points with their
+        observations, sigma0, covariances on request), None on failure
+    baseline_ratio : length of the baseline a-c in units of a-b from the median of the
+        distance ratios (before the bundle adjustment); NaN when not estimated
+    report : JSON-ready record of every decision: both pairs' two-view reports (GRIC scores),
+        the track counts, the scale-ratio statistics, the points rejected by the three-ray
+        check and why, the bundle adjustment (iterations, sigma0, outliers removed) and timings
+    """
+
+    images: tuple[int, ...]
+    success: bool
+    reason: str
+    block: Block | None
+    baseline_ratio: float
+    report: dict
+
+
+def triplet_inputs(matches: SequenceMatches) -> list[TripletInput]:
+    """The triplets ``(i, i+1, i+2)`` of an ordered sequence, in order."""
+    if not isinstance(matches, SequenceMatches):
+        raise ValueError(f"matches: expected SequenceMatches, got {type(matches).__name__}")
+    out = []
+    for i in range(matches.n_images - 2):
+        idx = (i, i + 1, i + 2)
+        out.append(TripletInput(idx, tuple(matches.cameras[v] for v in idx), tuple(matches.keypoints[v] for v in idx),
+                                matches.pair(i, i + 1), matches.pair(i, i + 2), matches.pair(i + 1, i + 2)))
+    return out
+
+
+def triplet_rng(seed: int, images: Sequence[int]) -> np.random.Generator:
+    """The generator of the model of ``images``: seeded by the base seed and the images only."""
+    return np.random.default_rng([int(seed), *(int(v) for v in images)])
+
+
+# ----------------------------------------------------------------------------- pieces
+
+
+@dataclass(frozen=True)
+class _Oriented:
+    """A pair's relative pose, its one-to-one inlier keypoint pairs (M, 2) and its report."""
+
+    pose: Rigid3 | None
+    keypoints: np.ndarray
+    report: dict
+    reason: str = ""
+
+
+def _orient_pair(pair: PairCorrespondences | None, cam_i: Camera, cam_j: Camera, options: TripletOptions,
+                 rng: np.random.Generator) -> _Oriented:
+    """Relative orientation of one pair (given or estimated) and its inlier keypoint pairs."""
+    if pair is None:
+        return _Oriented(None, np.zeros((0, 2), np.int64), {}, "no correspondences given")
+    tv: TwoViewResult | None = pair.two_view
+    report: dict = {"correspondences": len(pair), "given": tv is not None}
+    if tv is None:
+        needed = max(5, options.two_view.min_inliers)
+        if len(pair) < needed:
+            return _Oriented(None, np.zeros((0, 2), np.int64), report, f"{len(pair)} correspondences, need {needed}")
+        tv = estimate_two_view(pair.x_i, pair.x_j, cam_i, cam_j, options.two_view, rng)
+    report["two_view"] = tv.report()
+    if tv.decision != "essential" or tv.cam2_from_cam1 is None:
+        scores = ", ".join(f"{k} {v:.1f}" for k, v in tv.gric.items())
+        return _Oriented(None, np.zeros((0, 2), np.int64), report,
+                         f"{tv.decision}: {tv.message}" + (f" (GRIC {scores})" if scores else ""))
+    inliers = tv.inlier_mask if len(tv.inlier_mask) == len(pair) else np.ones(len(pair), bool)
+    k = np.stack([pair.k_i[inliers], pair.k_j[inliers]], axis=1)
+    unique = one_to_one(k[:, 0], k[:, 1])
+    report.update(inliers=int(inliers.sum()), ambiguous=int((~unique).sum()))
+    return _Oriented(tv.cam2_from_cam1, k[unique], report)
+
+
+def _normalized(camera: Camera, keypoints: Keypoints, ids: np.ndarray) -> np.ndarray:
+    """(M, 2) normalized coordinates of keypoints ``ids`` (NaN rows where they cannot be undistorted)."""
+    if len(ids) == 0:
+        return np.zeros((0, 2))
+    return camera.cam_from_img(keypoints.xy[ids])
+
+
+def _robust_stats(values: np.ndarray) -> dict:
+    """Median, robust relative spread and quantiles of positive ``values``, JSON-ready."""
+    med = float(np.median(values))
+    return {"count": int(len(values)), "median": med,
+            "robust_relative_std": float(_MAD_SCALE * np.median(np.abs(values - med)) / med),
+            "q10": float(np.quantile(values, 0.1)), "q90": float(np.quantile(values, 0.9))}
+
+
+def _baseline_ratio(xa: np.ndarray, xb: np.ndarray, xc: np.ndarray, b_from_a: Rigid3, c_from_a: Rigid3,
+                    min_angle_deg: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per common point the ratio ``|X_ab| / |X_ac|`` of its distances from a's centre.
+
+    Parameters
+    ----------
+    xa, xb, xc : (M, 2) normalized coordinates of the common points in a, b, c
+    b_from_a, c_from_a : unit-baseline relative poses
+
+    Returns
+    -------
+    ratio : (M,) the ratio (NaN where not usable)
+    usable : (M,) both triangulations valid with angles of at least ``min_angle_deg``
+    """
+    finite = np.isfinite(xa).all(axis=1) & np.isfinite(xb).all(axis=1) & np.isfinite(xc).all(axis=1)
+    ratio = np.full(len(xa), np.nan)
+    usable = np.zeros(len(xa), bool)
+    if not finite.any():
+        return ratio, usable
+    t_ab = triangulate_two_view(xa[finite], xb[finite], b_from_a)
+    t_ac = triangulate_two_view(xa[finite], xc[finite], c_from_a)
+    ok = t_ab.valid & t_ac.valid & (t_ab.angle_deg >= min_angle_deg) & (t_ac.angle_deg >= min_angle_deg)
+    d_ab = np.linalg.norm(np.where(ok[:, None], t_ab.points, 1.0), axis=1)
+    d_ac = np.linalg.norm(np.where(ok[:, None], t_ac.points, 1.0), axis=1)
+    idx = np.flatnonzero(finite)
+    ratio[idx[ok]] = d_ab[ok] / d_ac[ok]
+    usable[idx[ok]] = True
+    return ratio, usable
+
+
+def three_ray_check(xn: np.ndarray, poses: Sequence[Rigid3], cameras: Sequence[Camera], max_reproj_px: float,
+                    min_angle_deg: float) -> tuple[np.ndarray, np.ndarray, dict]:
+    """Intersect the rays of points seen in every view and check the intersections.
+
+    Parameters
+    ----------
+    xn : (T, V, 2) normalized coordinates of T points in all V views (NaN rows: not usable)
+    poses : V poses ``cam_from_world``
+    cameras : V cameras (for the reprojection error in pixels)
+    max_reproj_px : largest accepted reprojection error in any view, pixels
+    min_angle_deg : smallest accepted triangulation angle, degrees
+
+    Returns
+    -------
+    points : (T, 3) intersections (NaN where not computed)
+    accepted : (T,) bool
+    rejected : {"not_valid", "reprojection", "angle"} counts; the first failed test counts
+    """
+    n = len(xn)
+    points = np.full((n, 3), np.nan)
+    finite = np.isfinite(xn).all(axis=(1, 2))
+    valid = np.zeros(n, bool)
+    reproj = np.full(n, np.inf)
+    angle = np.zeros(n)
+    if finite.any():
+        tri = triangulate_multiview(xn[finite], np.ones(xn[finite].shape[:2], bool), list(poses),
+                                    min_views=xn.shape[1], cameras=list(cameras))
+        points[finite] = tri.points
+        valid[finite] = tri.valid
+        reproj[finite] = np.where(tri.valid, np.nanmax(np.where(tri.valid[:, None], tri.reproj_error_px, 0.0), axis=1),
+                                  np.inf)
+        angle[finite] = tri.angle_deg
+    not_valid = ~valid
+    bad_reproj = valid & (reproj > max_reproj_px)
+    bad_angle = valid & ~bad_reproj & (angle < min_angle_deg)
+    accepted = valid & ~bad_reproj & ~bad_angle
+    return points, accepted, {"not_valid": int(not_valid.sum()), "reprojection": int(bad_reproj.sum()),
+                              "angle": int(bad_angle.sum())}
+
+
+def _observation_arrays(images: Sequence[int], keypoints: Sequence[Keypoints], tracks: np.ndarray):
+    """Observations of points ``tracks (T, V)`` (keypoint ids per view): point, image, keypoint, pixel, cov."""
+    t, v = tracks.shape
+    point = np.repeat(np.arange(t), v)
+    view = np.tile(np.arange(v), t)
+    keypoint = tracks.reshape(-1)
+    pixel = np.zeros((t * v, 2))
+    has_cov = any(k.cov is not None for k in keypoints)
+    cov = np.full((t * v, 2, 2), np.nan) if has_cov else None
+    for k in range(v):
+        sel = view == k
+        pixel[sel] = keypoints[k].xy[keypoint[sel]]
+        if has_cov and keypoints[k].cov is not None:
+            cov[sel] = keypoints[k].cov[keypoint[sel]]
+    return point, np.asarray(images, np.int64)[view], keypoint, pixel, cov
+
+
+def _failed(images, reason: str, report: dict, t0: float, ratio: float = float("nan")) -> TripletModel:
+    report.update(success=False, reason=reason, seconds=round(time.perf_counter() - t0, 4))
+    return TripletModel(tuple(images), False, reason, None, ratio, report)
+
+
+# ----------------------------------------------------------------------------- triplet
+
+
+def orient_triplet(triplet: TripletInput, options: TripletOptions | None = None,
+                   rng: np.random.Generator | None = None) -> TripletModel:
+    """Orient one calibrated triplet (see the module docstring).
+
+    Parameters
+    ----------
+    triplet : the triplet's cameras, keypoints and pair correspondences
+    options : :class:`TripletOptions`
+    rng : generator of the RANSACs (default :func:`triplet_rng` of ``options.seed``)
+
+    Returns
+    -------
+    TripletModel; a triplet that cannot be oriented has ``success`` False and the reason
+    (a pair planar or rotation-only by GRIC, too few common points, too few points after
+    the three-ray check, a failed bundle adjustment), never an exception.
+    """
+    options = TripletOptions() if options is None else options
+    if not isinstance(triplet, TripletInput):
+        raise ValueError(f"triplet: expected TripletInput, got {type(triplet).__name__}")
+    rng = triplet_rng(options.seed, triplet.images) if rng is None else rng
+    t0 = time.perf_counter()
+    a, b, c = triplet.images
+    cam_a, cam_b, cam_c = triplet.cameras
+    kp_a, kp_b, kp_c = triplet.keypoints
+    report: dict = {"images": [a, b, c]}
+
+    pairs = {}
+    for name, pair, cam_j in (("ab", triplet.pair_ab, cam_b), ("ac", triplet.pair_ac, cam_c)):
+        oriented = _orient_pair(pair, cam_a, cam_j, options, rng)
+        report[f"pair_{name}"] = oriented.report
+        if oriented.pose is None:
+            j = b if name == "ab" else c
+            return _failed(triplet.images, f"pair ({a}, {j}): {oriented.reason}", report, t0)
+        pairs[name] = oriented
+    report["seconds_two_view"] = round(time.perf_counter() - t0, 4)
+
+    bc = None
+    if triplet.pair_bc is not None:
+        keep = one_to_one(triplet.pair_bc.k_i, triplet.pair_bc.k_j)
+        bc = np.stack([triplet.pair_bc.k_i[keep], triplet.pair_bc.k_j[keep]], axis=1)
+    tracks = triplet_tracks(pairs["ab"].keypoints, pairs["ac"].keypoints, bc)
+    report["tracks"] = tracks.counts
+
+    t1 = time.perf_counter()
+    kp = tracks.keypoints
+    xn = np.stack([_normalized(cam_a, kp_a, kp[:, 0]), _normalized(cam_b, kp_b, kp[:, 1]),
+                   _normalized(cam_c, kp_c, kp[:, 2])], axis=1).reshape(-1, 3, 2)
+    d = tracks.direct
+    ratio, usable = _baseline_ratio(xn[d, 0], xn[d, 1], xn[d, 2], pairs["ab"].pose, pairs["ac"].pose,
+                                    options.min_angle_deg)
+    if usable.sum() < options.min_common_points:
+        counts = tracks.counts
+        return _failed(triplet.images, f"too few common points: {int(usable.sum())} with a usable scale ratio "
+                                       f"({counts['direct']} matched in both pairs, {counts['conflicts']} of them "
+                                       f"contradicted by the pair ({b}, {c})), need {options.min_common_points}",
+                       report, t0)
+    stats = _robust_stats(ratio[usable])
+    s = stats["median"]
+    report["baseline_ratio"] = stats
+    c_from_a = Rigid3(pairs["ac"].pose.rotation, s * pairs["ac"].pose.translation)
+    poses = (Rigid3.identity(), pairs["ab"].pose, c_from_a)
+    report["seconds_scale"] = round(time.perf_counter() - t1, 4)
+
+    t1 = time.perf_counter()
+    points, accepted, rejected = three_ray_check(xn, poses, triplet.cameras, options.max_reproj_px,
+                                                 options.min_angle_deg)
+    report["three_ray_check"] = {"checked": len(kp), "accepted": int(accepted.sum()), "rejected": rejected}
+    report["seconds_three_ray_check"] = round(time.perf_counter() - t1, 4)
+    if accepted.sum() < options.min_points:
+        return _failed(triplet.images, f"too few points after the three-ray check: {int(accepted.sum())} of "
+                                       f"{len(kp)}, need {options.min_points}", report, t0, s)
+
+    obs = _observation_arrays(triplet.images, triplet.keypoints, kp[accepted])
+    block = make_block(triplet.images, triplet.cameras, poses, points[accepted], *obs)
+    adjusted = adjust_block(block, options.adjust)
+    report["bundle"] = adjusted.report
+    if not adjusted.success:
+        return _failed(triplet.images, adjusted.reason, report, t0, s)
+    if adjusted.block.n_points < options.min_points:
+        return _failed(triplet.images, f"too few points after the bundle adjustment: {adjusted.block.n_points}, "
+                                       f"need {options.min_points}", report, t0, s)
+    centers = adjusted.block.centers()
+    report["baseline_ratio_adjusted"] = float(np.linalg.norm(centers[2] - centers[0])
+                                              / np.linalg.norm(centers[1] - centers[0]))
+    report.update(success=True, reason="", points=adjusted.block.n_points, sigma0=adjusted.block.sigma0,
+                  seconds=round(time.perf_counter() - t0, 4))
+    final = replace(adjusted.block, report={"kind": "triplet", "triplet": report})
+    return TripletModel(triplet.images, True, "", final, s, report)
+
+
+def _orient_triplet_task(triplet: TripletInput, options: TripletOptions) -> TripletModel:
+    """One triplet in a worker (a top-level function, so that process pools can pickle it)."""
+    with blas_limit(options.blas_threads):
+        return orient_triplet(triplet, options)
+
+
+def orient_triplets(triplets: Sequence[TripletInput], options: TripletOptions | None = None,
+                    executor: Executor | None = None) -> list[TripletModel]:
+    """Orient independent triplets, serially or through an executor.
+
+    Parameters
+    ----------
+    triplets : the triplets
+    options : :class:`TripletOptions`
+    executor : a :class:`concurrent.futures.ThreadPoolExecutor` or ``ProcessPoolExecutor``
+        (None: serially in this thread)
+
+    Returns
+    -------
+    The models in the order of ``triplets``; each triplet's generator is seeded from
+    ``options.seed`` and its images only, so the result is the same bit for bit for any
+    executor and number of workers.
+    """
+    options = TripletOptions() if options is None else options
+    triplets = list(triplets)
+    for k, t in enumerate(triplets):
+        if not isinstance(t, TripletInput):
+            raise ValueError(f"triplets: entry {k} is not a TripletInput, got {type(t).__name__}")
+    with blas_limit(options.blas_threads):
+        if executor is None:
+            return [orient_triplet(t, options) for t in triplets]
+        return list(executor.map(_orient_triplet_task, triplets, [options] * len(triplets)))
+
+
+# ----------------------------------------------------------------------------- pair
+
+
+def orient_pair(pair: PairCorrespondences, cameras: Sequence[Camera], keypoints: Sequence[Keypoints],
+                options: TripletOptions | None = None, rng: np.random.Generator | None = None) -> TripletModel:
+    """A two-view model of a pair alone (a sequence of two images).
+
+    The pair is oriented as in a triplet, its inliers triangulated from their two rays and
+    checked (valid, reprojection error at most ``max_reproj_px``, angle at least
+    ``min_angle_deg``), then bundle adjusted.
+
+    Parameters
+    ----------
+    pair : the correspondences of images ``i < j``
+    cameras, keypoints : of images ``i`` and ``j``
+    options : :class:`TripletOptions`
+    rng : generator of the RANSAC (default :func:`triplet_rng` of ``options.seed``)
+
+    Returns
+    -------
+    TripletModel with two images (``baseline_ratio`` NaN).
+    """
+    options = TripletOptions() if options is None else options
+    if not isinstance(pair, PairCorrespondences):
+        raise ValueError(f"pair: expected PairCorrespondences, got {type(pair).__name__}")
+    if len(cameras) != 2 or len(keypoints) != 2:
+        raise ValueError("cameras, keypoints: expected two of each, for images i and j")
+    rng = triplet_rng(options.seed, pair.images) if rng is None else rng
+    t0 = time.perf_counter()
+    report: dict = {"images": list(pair.images)}
+    oriented = _orient_pair(pair, cameras[0], cameras[1], options, rng)
+    report["pair"] = oriented.report
+    if oriented.pose is None:
+        return _failed(pair.images, f"pair {pair.images}: {oriented.reason}", report, t0)
+    kp = oriented.keypoints
+    xn = np.stack([_normalized(cameras[0], keypoints[0], kp[:, 0]), _normalized(cameras[1], keypoints[1], kp[:, 1])],
+                  axis=1).reshape(-1, 2, 2)
+    poses = (Rigid3.identity(), oriented.pose)
+    points, accepted, rejected = three_ray_check(xn, poses, cameras, options.max_reproj_px, options.min_angle_deg)
+    report["two_ray_check"] = {"checked": len(kp), "accepted": int(accepted.sum()), "rejected": rejected}
+    if accepted.sum() < options.min_points:
+        return _failed(pair.images, f"too few points after the two-ray check: {int(accepted.sum())}, "
+                                    f"need {options.min_points}", report, t0)
+    obs = _observation_arrays(pair.images, keypoints, kp[accepted])
+    adjusted = adjust_block(make_block(pair.images, tuple(cameras), poses, points[accepted], *obs), options.adjust)
+    report["bundle"] = adjusted.report
+    if not adjusted.success:
+        return _failed(pair.images, adjusted.reason, report, t0)
+    report.update(success=True, reason="", points=adjusted.block.n_points, sigma0=adjusted.block.sigma0,
+                  seconds=round(time.perf_counter() - t0, 4))
+    final = replace(adjusted.block, report={"kind": "pair", "pair": report})
+    return TripletModel(pair.images, True, "", final, float("nan"), report)
