@@ -67,6 +67,26 @@ Pipeline of :func:`detect` on one grey image ``I`` (values in [0, 1]):
    orientation turns with the image. It is ill-defined where ``N`` is nearly isotropic
    (``q`` near 1) or the mean gradient is nearly zero (an X-junction).
 
+Arithmetic and shortcuts (they change the results only at the level of rounding): the
+gradients, the maps of 2. and 3. and the iteration of 5. are float32; the converged
+estimates are then polished by float64 Newton steps on the same (float32) gradients, and the
+system of 6. and 7. is float64 except for the convolutions of 6. (float32, a relative error of
+about 1e-6). Against float64 throughout, positions move by about 1e-6 px (99 % below 5e-5 px
+on fountain-P11; up to 1e-3 px for the few points in a thousand whose iteration oscillates
+within the 1e-3 px convergence limit), covariances by about 1e-4 relative. An estimate whose
+step falls below 1e-5 px has settled and is not iterated further (the float64 polish
+follows); one still held at ``max_shift + 0.5`` px from its maximum after the fourth Newton
+step has drifted away and is dropped (none of those came back within ``max_shift`` on the
+fountain-P11 and templeSparseRing levels). The patches are gathered around the maxima only
+and batched; NMS is a dilation. On a 3072 x 2048 image the pyramid, the noise estimate and
+the six levels take about 0.9 s on one core (the previous float64 implementation 4.6 s).
+
+:func:`detect_pyramid` adapts the scales to small levels (:meth:`FoerstnerOptions.for_level`):
+the number of local maxima of ``w`` falls with ``sigma_i^2``, so a 96 x 64 level with
+``sigma_i = 2`` has only about 35 of them (13 points on fountain-P11); with ``sigma_i`` about
+``sqrt(H W) / 256`` (at least 1.1) and the NMS radius scaled with it, small levels get about
+three times as many points at the same repeatability.
+
 Angles are radians in (-pi, pi], measured from the x axis towards the y axis (down).
 Pixel coordinates follow :mod:`sfm.conventions`. Noise and grey values are in the units of
 the image (e.g. [0, 1]); ``w`` is in (grey values / px)^2.
@@ -78,6 +98,8 @@ Interlaken, 1987.
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import logging
 import math
 from dataclasses import dataclass
@@ -86,11 +108,13 @@ from numbers import Integral
 import cv2
 import numpy as np
 from scipy.spatial import cKDTree
+from threadpoolctl import ThreadpoolController
 
 from matching.pyramid import Pyramid, level_to_level, noise_kernel as pyramid_noise_kernel
 from sfm.validation import in_range, positive
 
 log = logging.getLogger("sfm")
+_BLAS = ThreadpoolController()
 
 #: Iterations of the re-centred sub-pixel estimate: fixed-point steps ``x0 = N^-1 b``, then Newton steps.
 SUBPIXEL_ITERATIONS = 10
@@ -104,6 +128,20 @@ _MAD_TO_SIGMA = 1.4826
 _NOISE_KERNEL = np.array([[1.0, -2.0, 1.0], [-2.0, 4.0, -2.0], [1.0, -2.0, 1.0]])
 #: Derivative scale of the gradient that picks the flat pixels for :func:`estimate_noise`, pixels.
 NOISE_GRADIENT_SIGMA = 1.0
+#: An estimate of the (float32) iteration whose step is shorter than this has settled, at about the
+#: level of its rounding: it is not iterated further but polished in float64, pixels.
+_SETTLED_PX = 1e-5
+#: A float64 polishing step shorter than this leaves an error of the order of its square, pixels.
+_POLISHED_PX = 1e-5
+#: Float64 Newton steps at most of :func:`_polish`.
+_POLISH_ITERATIONS = 3
+#: From this iteration on (0-based; the fourth Newton step), an estimate held at ``max_shift + 0.5``
+#: px from its maximum has drifted away and is dropped.
+_DRIFT_ITERATIONS = 6
+#: Images with more pixels than this are sampled by :func:`estimate_noise` (a grid of tiles with about this many).
+NOISE_SAMPLE_PIXELS = 1 << 19
+#: Side of the interior of a tile of :func:`estimate_noise`, pixels.
+_NOISE_TILE = 32
 #: Points sub-pixel estimated at once (bounds the memory of the batched arrays).
 _CHUNK = 1024
 #: Estimates closer than this are one point (two maxima that converged to the same junction), pixels.
@@ -150,6 +188,11 @@ class FoerstnerOptions:
         curved edges) have large ones and are rarely found again in another view
     noise_floor : smallest noise standard deviation used, grey values (default: the
         quantization noise of 8-bit data in [0, 1] units), >= 0
+    side_per_sigma_i : scale rule of :func:`detect_pyramid` (see :meth:`for_level`): a level
+        whose geometric-mean side ``sqrt(H W)`` is below ``side_per_sigma_i * sigma_i`` pixels is
+        searched with the smaller integration scale ``sqrt(H W) / side_per_sigma_i``; ``None``:
+        ``sigma_i`` on every level
+    min_sigma_i : smallest integration scale of that rule, pixels
     """
 
     sigma_d: float = 0.7
@@ -162,6 +205,8 @@ class FoerstnerOptions:
     max_shift: float = 4.0
     max_std: float = 1.0
     noise_floor: float = 1.0 / (255.0 * math.sqrt(12.0))
+    side_per_sigma_i: float | None = 256.0
+    min_sigma_i: float = 1.1
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "sigma_d", positive("sigma_d", self.sigma_d))
@@ -175,6 +220,29 @@ class FoerstnerOptions:
         object.__setattr__(self, "max_shift", positive("max_shift", self.max_shift))
         object.__setattr__(self, "max_std", positive("max_std", self.max_std))
         object.__setattr__(self, "noise_floor", _check_nonnegative("noise_floor", self.noise_floor))
+        if self.side_per_sigma_i is not None:
+            object.__setattr__(self, "side_per_sigma_i", positive("side_per_sigma_i", self.side_per_sigma_i))
+        object.__setattr__(self, "min_sigma_i", positive("min_sigma_i", self.min_sigma_i))
+
+    def for_level(self, shape: tuple[int, int]) -> "FoerstnerOptions":
+        """The options :func:`detect_pyramid` uses on a level of ``shape = (H, W)`` pixels.
+
+        The integration scale is ``min(sigma_i, max(min_sigma_i, sqrt(H W) / side_per_sigma_i))``
+        and the NMS radius is scaled with it (rounded, at least 1); the rest is unchanged.
+        With the defaults, levels of at least 512 x 512 pixels (in area) keep ``sigma_i = 2``,
+        and the points of a small level are not limited by too few windows fitting into it:
+        the number of local maxima of ``w`` falls with the square of ``sigma_i``, while the
+        repeatability of the points stays about the same down to ``sigma_i = 1`` (measured on
+        fountain-P11 and templeSparseRing levels under similarity warps).
+        """
+        if self.side_per_sigma_i is None:
+            return self
+        side = math.sqrt(float(shape[0]) * float(shape[1]))
+        sigma_i = min(self.sigma_i, max(self.min_sigma_i, side / self.side_per_sigma_i))
+        if sigma_i == self.sigma_i:
+            return self
+        nms_radius = max(1, round(self.nms_radius * sigma_i / self.sigma_i))
+        return dataclasses.replace(self, sigma_i=sigma_i, nms_radius=nms_radius)
 
     @property
     def window_radius(self) -> int:
@@ -249,16 +317,18 @@ class Points:
         return cls(np.zeros((0, 2)), level, np.zeros((0, 2, 2)), np.zeros(0), np.zeros(0), np.zeros(0))
 
 
-def _as_gray(gray) -> np.ndarray:
+def _as_gray(gray) -> tuple[np.ndarray, float, float]:
+    """``gray`` as a contiguous float64 array, with its smallest and largest value."""
     arr = np.asarray(gray)
     if arr.ndim != 2:
         raise ValueError(f"gray: expected a 2-D (H, W) array, got shape {arr.shape}")
     if min(arr.shape) < 3:
         raise ValueError(f"gray: image of {arr.shape[1]} x {arr.shape[0]} px is too small (at least 3 x 3)")
     arr = np.ascontiguousarray(arr, dtype=np.float64)
-    if not np.isfinite(arr).all():
+    lo, hi = float(arr.min()), float(arr.max())  # NaN propagates, an infinity is the min or the max
+    if not (math.isfinite(lo) and math.isfinite(hi)):
         raise ValueError("gray: has NaN or infinite values")
-    return arr
+    return arr, lo, hi
 
 
 def _kernel_radius(sigma: float) -> int:
@@ -287,6 +357,17 @@ def gaussian_kernels(sigma: float) -> tuple[np.ndarray, np.ndarray]:
     return smooth, deriv
 
 
+def _gradients_into(gray: np.ndarray, sigma_d: float, gx: np.ndarray, gy: np.ndarray) -> None:
+    """Write the gradients of ``gray`` into ``gx``, ``gy`` (same shape and dtype, float32 or float64)."""
+    smooth, deriv = gaussian_kernels(sigma_d)
+    depth = cv2.CV_32F if gx.dtype == np.float32 else cv2.CV_64F
+    cv2.sepFilter2D(gray, depth, deriv, smooth, dst=gx, borderType=cv2.BORDER_REFLECT_101)
+    cv2.sepFilter2D(gray, depth, smooth, deriv, dst=gy, borderType=cv2.BORDER_REFLECT_101)
+    r = min(_kernel_radius(sigma_d), (min(gray.shape) + 1) // 2)
+    for g in (gx, gy):
+        g[:r], g[-r:], g[:, :r], g[:, -r:] = 0.0, 0.0, 0.0, 0.0
+
+
 def gradients(gray: np.ndarray, sigma_d: float) -> tuple[np.ndarray, np.ndarray]:
     """Gaussian-derivative gradients, zero within the filter radius of the image edge.
 
@@ -297,15 +378,29 @@ def gradients(gray: np.ndarray, sigma_d: float) -> tuple[np.ndarray, np.ndarray]
 
     Returns
     -------
-    gx, gy : (H, W) derivatives along x (columns) and y (rows), grey values per pixel
+    gx, gy : (H, W) float64 derivatives along x (columns) and y (rows), grey values per pixel
     """
-    smooth, deriv = gaussian_kernels(sigma_d)
-    gx = cv2.sepFilter2D(gray, cv2.CV_64F, deriv, smooth, borderType=cv2.BORDER_REFLECT_101)
-    gy = cv2.sepFilter2D(gray, cv2.CV_64F, smooth, deriv, borderType=cv2.BORDER_REFLECT_101)
-    r = min(_kernel_radius(sigma_d), (min(gray.shape) + 1) // 2)
-    for g in (gx, gy):
-        g[:r], g[-r:], g[:, :r], g[:, -r:] = 0.0, 0.0, 0.0, 0.0
+    arr = np.ascontiguousarray(gray, dtype=np.float64)
+    gx, gy = np.empty_like(arr), np.empty_like(arr)
+    _gradients_into(arr, sigma_d, gx, gy)
     return gx, gy
+
+
+def _noise_tiles(arr: np.ndarray, margin: int) -> np.ndarray:
+    """About :data:`NOISE_SAMPLE_PIXELS` / ``T^2`` tiles of ``(T + 2 margin)^2`` pixels on a regular grid.
+
+    ``T`` is :data:`_NOISE_TILE`; the grid spans the image, with as many tiles per row and
+    column as the aspect ratio asks for. Returns ``(n, T + 2 margin, T + 2 margin)``.
+    """
+    height, width = arr.shape
+    side = _NOISE_TILE + 2 * margin
+    count = NOISE_SAMPLE_PIXELS // _NOISE_TILE**2
+    rows = int(np.clip(round(math.sqrt(count * height / width)), 1, height // side))
+    cols = int(np.clip(count // rows, 1, width // side))
+    ys = np.round(np.linspace(0, height - side, rows)).astype(np.int64)
+    xs = np.round(np.linspace(0, width - side, cols)).astype(np.int64)
+    windows = np.lib.stride_tricks.sliding_window_view(arr, (side, side))
+    return windows[np.ix_(ys, xs)].reshape(rows * cols, side, side)
 
 
 def estimate_noise(gray) -> float:
@@ -323,6 +418,13 @@ def estimate_noise(gray) -> float:
     at 2 grey levels on :func:`matching.synthetic_images.make_texture`); spatially correlated
     noise (demosaicing, JPEG, pyramid levels above 0) is seen only by its high-frequency part.
 
+    An image of more than :data:`NOISE_SAMPLE_PIXELS` pixels is sampled: the same estimate over
+    the interiors of a regular grid of tiles with about that many pixels in all (the median of
+    half a million values has a relative standard error of about 0.2 %; on 8-bit images, whose
+    responses take few distinct values, the median may land on a neighbouring one: on the 11
+    fountain-P11 images 7 estimates are the same as over the whole image, the others differ by
+    0.3 to 1.9 %).
+
     Parameters
     ----------
     gray : (H, W) image, at least 3 x 3
@@ -331,13 +433,22 @@ def estimate_noise(gray) -> float:
     -------
     Noise standard deviation in grey values of the image.
     """
-    arr = _as_gray(gray)
-    response = cv2.filter2D(arr, cv2.CV_64F, _NOISE_KERNEL, borderType=cv2.BORDER_REFLECT_101)
-    gx, gy = gradients(arr, NOISE_GRADIENT_SIGMA)
-    # the interior, where neither filter sees the image edge (fall back to all of it on tiny images)
+    arr, _, _ = _as_gray(gray)
     b = _kernel_radius(NOISE_GRADIENT_SIGMA)
-    if min(arr.shape) > 2 * b + 2:
-        response, gx, gy = (a[b:-b, b:-b] for a in (response, gx, gy))
+    side = _NOISE_TILE + 2 * b
+    if arr.size > NOISE_SAMPLE_PIXELS and min(arr.shape) >= side:
+        tiles = _noise_tiles(arr, b)
+        # the tiles stacked along the rows: a tile's interior sees only its own pixels through either filter
+        stacked = tiles.reshape(-1, side)
+        response = cv2.filter2D(stacked, cv2.CV_64F, _NOISE_KERNEL, borderType=cv2.BORDER_REFLECT_101)
+        gx, gy = gradients(stacked, NOISE_GRADIENT_SIGMA)
+        response, gx, gy = (a.reshape(tiles.shape)[:, b:-b, b:-b] for a in (response, gx, gy))
+    else:
+        response = cv2.filter2D(arr, cv2.CV_64F, _NOISE_KERNEL, borderType=cv2.BORDER_REFLECT_101)
+        gx, gy = gradients(arr, NOISE_GRADIENT_SIGMA)
+        # the interior, where neither filter sees the image edge (fall back to all of it on tiny images)
+        if min(arr.shape) > 2 * b + 2:
+            response, gx, gy = (a[b:-b, b:-b] for a in (response, gx, gy))
     g2 = gx * gx + gy * gy
     flat = g2 <= np.median(g2)
     return float(_MAD_TO_SIGMA * np.median(np.abs(response[flat])) / 6.0)
@@ -392,6 +503,9 @@ def noise_w(noise_sigma: float, sigma_d: float, noise_kernel=None) -> float:
 def interest_maps(gray, options: FoerstnerOptions | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The Förstner maps ``w = det N / tr N`` and ``q = 4 det N / tr^2 N`` (0 where ``tr N = 0``).
 
+    Computed in float64 throughout: the reference for :func:`detect`, which computes ``w`` in
+    float32 to select its candidates.
+
     Parameters
     ----------
     gray : (H, W) image
@@ -403,80 +517,125 @@ def interest_maps(gray, options: FoerstnerOptions | None = None) -> tuple[np.nda
     q : (H, W) in [0, 1]
     """
     options = FoerstnerOptions() if options is None else options
-    gx, gy = gradients(_as_gray(gray), options.sigma_d)
-    return _maps(gx, gy, options.sigma_i)
+    arr, _, _ = _as_gray(gray)
+    tensor = _tensor(*gradients(arr, options.sigma_d), options.sigma_i)
+    return _w_map(*tensor), _roundness(*tensor)
 
 
-def _maps(gx: np.ndarray, gy: np.ndarray, sigma_i: float) -> tuple[np.ndarray, np.ndarray]:
+def _tensor(gx: np.ndarray, gy: np.ndarray, sigma_i: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The structure tensor ``G_sigma_i * (g g^T)``: ``N_xx, N_xy, N_yy`` in the dtype of the gradients."""
     size = 2 * _kernel_radius(sigma_i) + 1
+    out = []
+    for a, b in ((gx, gx), (gx, gy), (gy, gy)):
+        product = np.multiply(a, b)
+        cv2.GaussianBlur(product, (size, size), sigma_i, dst=product, sigmaY=sigma_i, borderType=cv2.BORDER_REFLECT_101)
+        out.append(product)
+    return out[0], out[1], out[2]
 
-    def blur(a: np.ndarray) -> np.ndarray:
-        return cv2.GaussianBlur(a, (size, size), sigma_i, sigmaY=sigma_i, borderType=cv2.BORDER_REFLECT_101)
 
-    nxx, nxy, nyy = blur(gx * gx), blur(gx * gy), blur(gy * gy)
+def _w_map(nxx: np.ndarray, nxy: np.ndarray, nyy: np.ndarray) -> np.ndarray:
+    """``w = det N / tr N`` (``det`` clamped at 0; 0 where ``tr N = 0``), in the dtype of ``N``.
+
+    ``tr N = 0`` only where ``N = 0`` (``N_xx, N_yy >= 0`` and ``N_xy^2 <= N_xx N_yy``), where the
+    clamped ``det`` is 0 too: dividing by ``max(tr N, tiny)`` gives the 0.
+    """
+    w = np.multiply(nxx, nyy)
+    scratch = np.multiply(nxy, nxy)
+    w -= scratch
+    np.maximum(w, 0.0, out=w)
+    np.add(nxx, nyy, out=scratch)
+    np.maximum(scratch, np.finfo(w.dtype).tiny, out=scratch)
+    return np.divide(w, scratch, out=w)
+
+
+def _roundness(nxx: np.ndarray, nxy: np.ndarray, nyy: np.ndarray) -> np.ndarray:
+    """``q = 4 det N / tr^2 N`` in [0, 1] (0 where ``tr N = 0``)."""
     det = np.maximum(nxx * nyy - nxy * nxy, 0.0)
     tr = nxx + nyy
     positive_tr = tr > 0.0
     safe = np.where(positive_tr, tr, 1.0)
-    w = np.where(positive_tr, det / safe, 0.0)
-    q = np.where(positive_tr, np.clip(4.0 * det / (safe * safe), 0.0, 1.0), 0.0)
-    return w, q
+    return np.where(positive_tr, np.clip(4.0 * det / (safe * safe), 0.0, 1.0), 0.0)
 
 
-def _nms_kernels(radius: int) -> tuple[np.ndarray, np.ndarray]:
-    """Disk kernels for dilation: all neighbours, and those before the centre in raster order."""
+def _nms_kernel(radius: int) -> tuple[np.ndarray, np.ndarray]:
+    """Disk of all neighbours (a dilation kernel) and the offsets ``(K, 2)`` (dy, dx) before the centre in raster order."""
     o = np.arange(-radius, radius + 1)
     oy, ox = np.meshgrid(o, o, indexing="ij")
     disk = (ox * ox + oy * oy) <= radius * radius
     full = disk.copy()
     full[radius, radius] = False
     earlier = disk & ((oy < 0) | ((oy == 0) & (ox < 0)))
-    return full.astype(np.uint8), earlier.astype(np.uint8)
+    return full.astype(np.uint8), np.stack([oy[earlier], ox[earlier]], -1)
 
 
-def _local_maxima(w: np.ndarray, radius: int) -> np.ndarray:
-    """Mask of pixels that are the largest ``w`` in their disk; on a plateau the first in raster order."""
-    full, earlier = _nms_kernels(radius)
-    neg = -np.inf
-    max_all = cv2.dilate(w, full, borderType=cv2.BORDER_CONSTANT, borderValue=neg)
-    max_earlier = cv2.dilate(w, earlier, borderType=cv2.BORDER_CONSTANT, borderValue=neg)
-    return (w >= max_all) & (w > max_earlier)
-
-
-def _full_convolve(a: np.ndarray, kernel: np.ndarray, axis: int) -> np.ndarray:
-    """Full discrete convolution of ``a`` with a 1-D kernel of odd length along ``axis``."""
-    n = a.shape[axis]
-    shape = list(a.shape)
-    shape[axis] += len(kernel) - 1
-    out = np.zeros(shape)
-    for i, value in enumerate(kernel):
-        index = [slice(None)] * a.ndim
-        index[axis] = slice(i, i + n)
-        out[tuple(index)] += value * a
-    return out
+def _maxima(w: np.ndarray, radius: int, w_min: float, border: int) -> tuple[np.ndarray, np.ndarray]:
+    """Rows and columns (raster order) of the pixels at least ``border`` from the edge with ``w >= w_min``,
+    ``w > 0``, and the largest ``w`` in their disk of ``radius`` (of equal ones the first in raster order)."""
+    height, width = w.shape
+    empty = np.zeros(0, dtype=np.int64)
+    if 2 * border >= min(height, width):
+        return empty, empty
+    full, earlier = _nms_kernel(radius)
+    largest = cv2.dilate(w, full, borderType=cv2.BORDER_CONSTANT, borderValue=-np.inf)
+    # w > 0 and w >= w_min in one comparison (in w's dtype; the smallest positive value stands for 0)
+    threshold = max(w.dtype.type(w_min), np.finfo(w.dtype).smallest_subnormal)
+    mask = w >= largest
+    mask &= w >= threshold
+    if border:
+        mask[:border], mask[-border:], mask[:, :border], mask[:, -border:] = False, False, False, False
+    rows, cols = np.divmod(np.flatnonzero(mask), width)
+    # a plateau: drop a pixel with an equal neighbour before it (the dilation makes no neighbour larger)
+    ny, nx = rows[:, None] + earlier[:, 0], cols[:, None] + earlier[:, 1]
+    inside = (ny >= 0) & (ny < height) & (nx >= 0) & (nx < width)
+    tied = inside & (w[np.clip(ny, 0, height - 1), np.clip(nx, 0, width - 1)] == w[rows, cols][:, None])
+    first = ~tied.any(axis=1)
+    return rows[first], cols[first]
 
 
 @dataclass(frozen=True, eq=False)
-class _Patches:
-    """Gradient patches around integer maxima: (N, P, P) pixel coordinates and gradients."""
+class _Gradients:
+    """Gradients with ``pad`` pixels of zeros on every side, from which patches are gathered.
 
-    px: np.ndarray
-    py: np.ndarray
+    ``gx``, ``gy`` are (H + 2 pad, W + 2 pad) float32 or float64; pixel (x, y) of the image is
+    ``gx[y + pad, x + pad]``.
+    """
+
     gx: np.ndarray
     gy: np.ndarray
+    pad: int
+
+    @property
+    def inner(self) -> tuple[np.ndarray, np.ndarray]:
+        """Views of the (H, W) image part of ``gx`` and ``gy``."""
+        p = self.pad
+        return self.gx[p:-p, p:-p], self.gy[p:-p, p:-p]
+
+    def gather(self, centers: np.ndarray, half: int, dtype=np.float64) -> tuple[np.ndarray, np.ndarray]:
+        """Patches ``(N, P, P)``, ``P = 2 half + 1``, of ``gx`` and ``gy`` around the pixels ``centers (N, 2)``.
+
+        Every patch must lie within the padded arrays (``|offset| <= pad`` beyond the image).
+        """
+        wp = self.gx.shape[1]
+        o = np.arange(-half, half + 1)
+        offsets = (o[:, None] * wp + o[None, :]).ravel()
+        base = (centers[:, 1] + self.pad) * wp + (centers[:, 0] + self.pad)
+        index = base[:, None] + offsets
+        size = 2 * half + 1
+        shape = (len(centers), size, size)
+        return (
+            np.take(self.gx.ravel(), index).reshape(shape).astype(dtype, copy=False),
+            np.take(self.gy.ravel(), index).reshape(shape).astype(dtype, copy=False),
+        )
 
 
-@dataclass(frozen=True, eq=False)
-class _Junction:
-    """The junction system at ``center``; see the module docstring, 5. and 6."""
-
-    wts: np.ndarray  # (N, P, P) weights W_k
-    rx: np.ndarray  # (N, P, P) r_k = x_k - center
-    ry: np.ndarray
-    wgr: np.ndarray  # (N, P, P) W_k g_k^T r_k
-    n: np.ndarray  # (N, 2, 2) sum W g g^T
-    f: np.ndarray  # (N, 2) F = sum W g g^T r
-    a: np.ndarray  # (N, 2, 2) A = -dF/dcenter
+def _padded_gradients(gray: np.ndarray, sigma_d: float, pad: int) -> _Gradients:
+    """Gradients of ``gray`` (float32 or float64, kept) in zero-padded arrays (see :func:`gradients` for the filters)."""
+    height, width = gray.shape
+    gx = np.zeros((height + 2 * pad, width + 2 * pad), dtype=gray.dtype)
+    gy = np.zeros_like(gx)
+    grads = _Gradients(gx, gy, pad)
+    _gradients_into(gray, sigma_d, *grads.inner)
+    return grads
 
 
 def _patch_reach(options: FoerstnerOptions) -> int:
@@ -484,33 +643,80 @@ def _patch_reach(options: FoerstnerOptions) -> int:
     return options.window_radius + int(math.ceil(options.max_shift)) + 2
 
 
-def _gather(pad_x: np.ndarray, pad_y: np.ndarray, pixels: np.ndarray, half: int, pad: int) -> _Patches:
-    """Patches of ``2 half + 1`` pixels around ``pixels (N, 2)`` from gradients padded by ``pad >= half``."""
-    o = np.arange(-half, half + 1)
-    oy, ox = np.meshgrid(o, o, indexing="ij")
-    px = pixels[:, 0, None, None] + ox
-    py = pixels[:, 1, None, None] + oy
-    return _Patches(px.astype(np.float64), py.astype(np.float64), pad_x[py + pad, px + pad], pad_y[py + pad, px + pad])
+def _patch_slack(options: FoerstnerOptions) -> float:
+    """How far (per axis, exclusive) an estimate may be from the centre pixel of its patch of half side
+    ``window_radius``: a window pixel ``o`` (``|o - d| <= 3 sigma_i`` for an estimate at offset ``d``)
+    is then in the patch. At least 1 px."""
+    return options.window_radius + 1.0 - 3.0 * options.sigma_i
 
 
-def _junction(p: _Patches, center: np.ndarray, sigma_i: float) -> _Junction:
-    """Weights, N, F and A of the re-centred junction estimate at ``center (N, 2)``."""
-    rx = p.px - center[:, 0, None, None]
-    ry = p.py - center[:, 1, None, None]
-    r2 = rx * rx + ry * ry
-    wts = np.exp(-0.5 * r2 / sigma_i**2) * (r2 <= (3.0 * sigma_i) ** 2)
+@functools.lru_cache(maxsize=16)
+def _moment_basis(half: int, dtype=np.float64) -> np.ndarray:
+    """``(P^2, 6)`` monomials ``1, ox, oy, ox^2, ox oy, oy^2`` of the patch offsets, raster order."""
+    o = np.arange(-half, half + 1, dtype=np.float64)
+    oy, ox = (a.ravel() for a in np.meshgrid(o, o, indexing="ij"))
+    basis = np.stack([np.ones_like(ox), ox, oy, ox * ox, ox * oy, oy * oy], -1).astype(dtype)
+    basis.flags.writeable = False
+    return basis
 
-    def total(a: np.ndarray) -> np.ndarray:
-        return a.sum(axis=(1, 2))
 
-    wgx, wgy = wts * p.gx, wts * p.gy
-    n_xy = total(wgx * p.gy)
-    n = np.stack([np.stack([total(wgx * p.gx), n_xy], -1), np.stack([n_xy, total(wgy * p.gy)], -1)], -2)
-    wgr = wgx * rx + wgy * ry
-    gx_wgr, gy_wgr = wgr * p.gx, wgr * p.gy
-    f = np.stack([total(gx_wgr), total(gy_wgr)], -1)
-    dw = np.stack([np.stack([total(gx_wgr * rx), total(gx_wgr * ry)], -1), np.stack([total(gy_wgr * rx), total(gy_wgr * ry)], -1)], -2)
-    return _Junction(wts, rx, ry, wgr, n, f, n - dw / sigma_i**2)
+def _products(gx: np.ndarray, gy: np.ndarray) -> np.ndarray:
+    """``(N, 3, P^2)``: ``gx^2, gx gy, gy^2`` of patches ``(N, P, P)``, in their dtype."""
+    n, size = len(gx), gx.shape[1] * gx.shape[2]
+    gx, gy = gx.reshape(n, size), gy.reshape(n, size)
+    out = np.empty((n, 3, size), dtype=gx.dtype)
+    np.multiply(gx, gx, out=out[:, 0])
+    np.multiply(gx, gy, out=out[:, 1])
+    np.multiply(gy, gy, out=out[:, 2])
+    return out
+
+
+def _weights(offset: np.ndarray, half: int, sigma_i: float, dtype=np.float64) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Window weights ``W_k`` ``(N, P, P)`` around ``center = pixel + offset`` and ``r_k = x_k - center``.
+
+    Returns ``wts``, and ``rx (N, 1, P)``, ``ry (N, P, 1)`` (they broadcast to the patch), in ``dtype``.
+    """
+    o = np.arange(-half, half + 1, dtype=dtype)
+    offset = offset.astype(dtype, copy=False)
+    rx = o - offset[:, 0, None]
+    ry = o - offset[:, 1, None]
+    r2 = ry[:, :, None] ** 2 + rx[:, None, :] ** 2
+    scale = dtype(-0.5 / sigma_i**2)
+    wts = np.exp(scale * ry * ry)[:, :, None] * np.exp(scale * rx * rx)[:, None, :]
+    wts *= r2 <= dtype((3.0 * sigma_i) ** 2)
+    return wts, rx[:, None, :], ry[:, :, None]
+
+
+def _system(products: np.ndarray, offset: np.ndarray, half: int, sigma_i: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``N``, ``F`` and ``A`` (float64) of the junction estimate (module docstring, 5. and 6.) at ``center = pixel + offset``.
+
+    All sums are ``S_p(a, b) = sum_k W_k P_k r_x^a r_y^b`` for the gradient products
+    ``P = gx^2, gx gy, gy^2`` (``products (N, 3, P^2)``) and ``a + b <= 2``: one matrix product
+    of the weighted products with :func:`_moment_basis` (moments about the centre pixel), then
+    the binomial shift to moments about ``center`` (``r = o - offset``, ``|offset| <`` :func:`_patch_slack`).
+    The weights and the moments are computed in the dtype of ``products``.
+    """
+    n, dtype = len(products), products.dtype.type
+    wts, _, _ = _weights(offset, half, sigma_i, dtype)
+    size = products.shape[2]
+    m = ((wts.reshape(n, 1, size) * products).reshape(3 * n, size) @ _moment_basis(half, dtype)).reshape(n, 3, 6)
+    m = m.astype(np.float64, copy=False)
+    dx, dy = offset[:, 0, None], offset[:, 1, None]
+    m0, mx, my = m[..., 0], m[..., 1], m[..., 2]
+    s10 = mx - dx * m0
+    s01 = my - dy * m0
+    s20 = m[..., 3] - 2.0 * dx * mx + dx * dx * m0
+    s11 = m[..., 4] - dx * my - dy * mx + dx * dy * m0
+    s02 = m[..., 5] - 2.0 * dy * my + dy * dy * m0
+    xx, xy, yy = 0, 1, 2
+    nmat = np.empty((n, 2, 2))
+    nmat[:, 0, 0], nmat[:, 0, 1], nmat[:, 1, 0], nmat[:, 1, 1] = m0[:, xx], m0[:, xy], m0[:, xy], m0[:, yy]
+    f = np.empty((n, 2))
+    f[:, 0], f[:, 1] = s10[:, xx] + s01[:, xy], s10[:, xy] + s01[:, yy]
+    dw = np.empty((n, 2, 2))
+    dw[:, 0, 0], dw[:, 0, 1] = s20[:, xx] + s11[:, xy], s11[:, xx] + s02[:, xy]
+    dw[:, 1, 0], dw[:, 1, 1] = s20[:, xy] + s11[:, yy], s11[:, xy] + s02[:, yy]
+    return nmat, f, nmat - dw / sigma_i**2
 
 
 def _solve2(m: np.ndarray, rhs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -519,60 +725,183 @@ def _solve2(m: np.ndarray, rhs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     scale = np.maximum(np.abs(m[:, 0, 0]) + np.abs(m[:, 1, 1]), 1e-300)
     regular = np.abs(det) > 1e-12 * scale * scale
     safe = np.where(regular, det, 1.0)
-    x = np.stack([m[:, 1, 1] * rhs[:, 0] - m[:, 0, 1] * rhs[:, 1], m[:, 0, 0] * rhs[:, 1] - m[:, 1, 0] * rhs[:, 0]], -1)
-    return np.where(regular[:, None], x / safe[:, None], 0.0), regular
+    x = np.empty_like(rhs)
+    x[:, 0] = m[:, 1, 1] * rhs[:, 0] - m[:, 0, 1] * rhs[:, 1]
+    x[:, 1] = m[:, 0, 0] * rhs[:, 1] - m[:, 1, 0] * rhs[:, 0]
+    x /= safe[:, None]
+    x[~regular] = 0.0
+    return x, regular
 
 
-def _window_patches(pad_x: np.ndarray, pad_y: np.ndarray, center: np.ndarray, options: FoerstnerOptions) -> _Patches:
-    """Patches that hold the whole window around ``center (N, 2)``: centred on its nearest pixel."""
-    return _gather(pad_x, pad_y, np.round(center).astype(np.int64), options.window_radius + 1, _patch_reach(options))
+def _iterate(grads: _Gradients, pixels: np.ndarray, options: FoerstnerOptions) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The iteration of the sub-pixel estimate from the maxima ``pixels (N, 2)``, in the dtype of the gradients.
 
+    :data:`_FIXED_POINT_ITERATIONS` fixed-point steps, then Newton steps, :data:`SUBPIXEL_ITERATIONS`
+    in all; an estimate is held within ``max_shift + 0.5`` px (per axis) of its maximum. A point
+    whose step falls below :data:`_SETTLED_PX` is not iterated further; one still held at that
+    limit after :data:`_DRIFT_ITERATIONS` has drifted
+    away and is dropped. A patch is gathered again only when the estimate has moved more than
+    :func:`_patch_slack` (per axis) from the patch's centre pixel.
 
-def _refine(pad_x: np.ndarray, pad_y: np.ndarray, pixels: np.ndarray, options: FoerstnerOptions) -> tuple[np.ndarray, np.ndarray]:
-    """Sub-pixel junction estimates ``(N, 2)`` from the maxima ``pixels``, and which converged near them."""
+    Returns
+    -------
+    center : (N, 2) estimates
+    ok : (N,) the systems stayed regular and the point did not drift away
+    step : (N,) length of the last step, pixels
+    """
+    half, slack, dtype = options.window_radius, _patch_slack(options), grads.gx.dtype.type
     center = pixels.astype(np.float64)
     ok = np.ones(len(pixels), dtype=bool)
-    step = np.zeros_like(center)
+    step_norm = np.zeros(len(pixels))
     limit = options.max_shift + 0.5
+    active = np.arange(len(pixels))
+    window = pixels.copy()
+    products = _products(*grads.gather(window, half, dtype))
     for it in range(SUBPIXEL_ITERATIONS):
-        j = _junction(_window_patches(pad_x, pad_y, center, options), center, options.sigma_i)
-        step, regular = _solve2(j.n if it < _FIXED_POINT_ITERATIONS else j.a, j.f)
-        ok &= regular
-        # a drifting estimate is held near its maximum; it is dropped below
-        center = pixels + np.clip(center + step - pixels, -limit, limit)
-    ok &= np.linalg.norm(step, axis=1) <= _CONVERGENCE_PX
-    ok &= np.linalg.norm(center - pixels, axis=1) <= options.max_shift
+        x = center[active]
+        moved = np.abs(x - window).max(axis=1) >= slack
+        if moved.any():
+            window[moved] = np.round(x[moved]).astype(np.int64)
+            products[moved] = _products(*grads.gather(window[moved], half, dtype))
+        nmat, f, a = _system(products, x - window, half, options.sigma_i)
+        step, regular = _solve2(nmat if it < _FIXED_POINT_ITERATIONS else a, f)
+        shift = x + step - pixels[active]
+        held = (np.abs(shift) > limit).any(axis=1)
+        ok[active] &= regular & ~(held & (it >= _DRIFT_ITERATIONS))
+        center[active] = pixels[active] + np.clip(shift, -limit, limit)
+        norm = np.hypot(step[:, 0], step[:, 1])
+        step_norm[active] = norm
+        moving = (norm > _SETTLED_PX) & ok[active]
+        if not moving.all():
+            active, window, products = active[moving], window[moving], products[moving]
+            if len(active) == 0:
+                break
+    return center, ok, step_norm
+
+
+def _polish(grads: _Gradients, center: np.ndarray, options: FoerstnerOptions) -> tuple[np.ndarray, np.ndarray]:
+    """Float64 Newton steps from estimates ``center (N, 2)`` near their roots.
+
+    A point stops when a step is below :data:`_POLISHED_PX`, after :data:`_POLISH_ITERATIONS`
+    steps at most; it fails if its system is singular or a step is longer than 1e-3 px (the
+    convergence limit of :func:`_refine`). Returns the estimates and which did not fail.
+    """
+    half = options.window_radius
+    center = center.copy()
+    ok = np.ones(len(center), dtype=bool)
+    todo = np.arange(len(center))
+    for _ in range(_POLISH_ITERATIONS):
+        window = np.round(center[todo]).astype(np.int64)
+        _, f, a = _system(_products(*grads.gather(window, half)), center[todo] - window, half, options.sigma_i)
+        step, regular = _solve2(a, f)
+        norm = np.hypot(step[:, 0], step[:, 1])
+        near = regular & (norm <= _CONVERGENCE_PX)
+        center[todo[near]] += step[near]
+        ok[todo] = near
+        todo = todo[near & (norm > _POLISHED_PX)]
+        if len(todo) == 0:
+            break
     return center, ok
 
 
-def _covariance_unit(p: _Patches, j: _Junction, filters: tuple[np.ndarray, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+def _refine(grads: _Gradients, pixels: np.ndarray, options: FoerstnerOptions) -> tuple[np.ndarray, np.ndarray]:
+    """Sub-pixel junction estimates ``(N, 2)`` from the maxima ``pixels``, and which converged near them.
+
+    The iteration (:func:`_iterate`) runs in the dtype of the gradients (float32), which leaves
+    the estimates about 1e-5 px from the root; those whose last step is at most 1e-3 px are
+    polished by float64 Newton steps (:func:`_polish`), so the result is the float64 root of the
+    equations of the (float32) gradients. A point converged if no step of either is longer than
+    1e-3 px at the end and its estimate is within ``max_shift`` of its maximum.
+    """
+    center, ok, step = _iterate(grads, pixels, options)
+    index = np.flatnonzero(ok & (step <= _CONVERGENCE_PX))
+    ok[:] = False
+    center[index], ok[index] = _polish(grads, center[index], options)
+    ok &= np.hypot(*(center - pixels).T) <= options.max_shift
+    return center, ok
+
+
+@dataclass(frozen=True, eq=False)
+class _Junction:
+    """The junction system at the final estimates; see the module docstring, 5. to 7."""
+
+    gx: np.ndarray  # (N, P, P) gradient patches
+    gy: np.ndarray
+    wts: np.ndarray  # (N, P, P) weights W_k
+    rx: np.ndarray  # (N, 1, P) and (N, P, 1): r_k = x_k - center
+    ry: np.ndarray
+    n: np.ndarray  # (N, 2, 2) sum W g g^T
+    a: np.ndarray  # (N, 2, 2) A = -dF/dcenter
+
+
+def _junction(grads: _Gradients, center: np.ndarray, options: FoerstnerOptions) -> _Junction:
+    """Patches, weights and the system of the estimates ``center (N, 2)`` (patches centred on their nearest pixels)."""
+    half = options.window_radius
+    pixels = np.round(center).astype(np.int64)
+    gx, gy = grads.gather(pixels, half)
+    offset = center - pixels
+    nmat, _, a = _system(_products(gx, gy), offset, half, options.sigma_i)
+    wts, rx, ry = _weights(offset, half, options.sigma_i)
+    return _Junction(gx, gy, wts, rx, ry, nmat, a)
+
+
+@functools.lru_cache(maxsize=32)
+def _convolution_matrix(kernel: tuple[float, ...], n: int) -> np.ndarray:
+    """``(n + K - 1, n)`` float32 matrix of the full discrete convolution of a length-``n`` signal with ``kernel``."""
+    k = np.array(kernel, dtype=np.float32)
+    i, j = np.meshgrid(np.arange(n + len(k) - 1), np.arange(n), indexing="ij")
+    lag = i - j
+    matrix = np.where((lag >= 0) & (lag < len(k)), k[np.clip(lag, 0, len(k) - 1)], np.float32(0.0))
+    matrix.flags.writeable = False
+    return matrix
+
+
+def _convolve_patches(u: np.ndarray, kernel_x: np.ndarray, kernel_y: np.ndarray) -> np.ndarray:
+    """Full 2-D convolution of patches ``(..., P, P)`` with ``kernel_y (x) kernel_x``: ``(..., P + Ky - 1, P + Kx - 1)``."""
+    size = u.shape[-1]
+    tx = _convolution_matrix(tuple(kernel_x), size)
+    ty = _convolution_matrix(tuple(kernel_y), size)
+    along_x = u.reshape(-1, size) @ tx.T  # rows: (..., y)
+    along_x = np.swapaxes(along_x.reshape(*u.shape[:-1], tx.shape[0]), -1, -2)  # (..., x', y)
+    both = along_x.reshape(-1, size) @ ty.T  # rows: (..., x')
+    return np.swapaxes(both.reshape(*u.shape[:-2], tx.shape[0], ty.shape[0]), -1, -2)
+
+
+def _covariance_unit(j: _Junction, filters: tuple[np.ndarray, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
     """Covariance ``(N, 2, 2)`` of the estimate per unit noise variance, and where ``A`` is regular.
 
     ``dx0 = A^-1 sum_k U_k dg_k`` with ``U_k = W_k ((g_k^T r_k) I + g_k r_k^T)``; ``gx(k) =
     sum_o Kx(o) I(k + o)`` is a correlation, so ``sum_k U_k dgx(k) = sum_j (U * Kx)(j) n_j`` with
     ``*`` the convolution and ``n`` white, and ``cov = A^-1 (sum_j V_j V_j^T) A^-T`` with
     ``V = U * K``; ``filters`` are the kernels of :func:`noise_filters` (symmetric noise shaping
-    commutes with the correlation).
+    commutes with the correlation). The convolutions are matrix products with the convolution
+    (Toeplitz) matrices of the 1-D kernels, in float32 (a relative error of about 1e-6 in ``cov``).
     """
-    grad = np.stack([p.gx, p.gy], 1)  # (N, 2, P, P)
-    rvec = np.stack([j.rx, j.ry], 1)
-    u = j.wts[:, None, None] * grad[:, :, None] * rvec[:, None, :]  # W g r^T: (N, 2, 2, P, P)
-    u[:, 0, 0] += j.wgr
-    u[:, 1, 1] += j.wgr
-    smooth, deriv = filters
-    v = _full_convolve(_full_convolve(u[:, :, 0], deriv, -1), smooth, -2)
-    v += _full_convolve(_full_convolve(u[:, :, 1], smooth, -1), deriv, -2)
-    m = np.einsum("napq,nbpq->nab", v, v)
-    _, regular = _solve2(j.a, np.zeros((len(m), 2)))
+    n, size = len(j.gx), j.gx.shape[-1]
+    rx = np.broadcast_to(j.rx, (n, size, size))
+    ry = np.broadcast_to(j.ry, (n, size, size))
+    wgx, wgy = j.wts * j.gx, j.wts * j.gy
+    wgr = wgx * rx + wgy * ry
+    # U[:, a, c] = dF_a / dg_c = W g_a r_c + delta_ac W g^T r
+    u = np.empty((n, 2, 2, size, size), dtype=np.float32)
+    np.add(wgx * rx, wgr, out=u[:, 0, 0], casting="same_kind")
+    np.multiply(wgx, ry, out=u[:, 0, 1], casting="same_kind")
+    np.multiply(wgy, rx, out=u[:, 1, 0], casting="same_kind")
+    np.add(wgy * ry, wgr, out=u[:, 1, 1], casting="same_kind")
+    smooth, deriv = (k.astype(np.float32) for k in filters)
+    v = _convolve_patches(u[:, :, 0], deriv, smooth) + _convolve_patches(u[:, :, 1], smooth, deriv)
+    v = v.reshape(n, 2, v.shape[-2] * v.shape[-1])
+    m = (v @ np.swapaxes(v, 1, 2)).astype(np.float64)
+    _, regular = _solve2(j.a, np.zeros((n, 2)))
     a_inv = np.linalg.inv(np.where(regular[:, None, None], j.a, np.eye(2)))
     cov = a_inv @ m @ np.swapaxes(a_inv, 1, 2)
     return 0.5 * (cov + np.swapaxes(cov, 1, 2)), regular
 
 
-def _orientation(p: _Patches, j: _Junction) -> np.ndarray:
+def _orientation(j: _Junction) -> np.ndarray:
     """Direction ``(N,)`` of the main eigenvector of ``N``, signed by the window's mean gradient."""
     theta = 0.5 * np.arctan2(2.0 * j.n[:, 0, 1], j.n[:, 0, 0] - j.n[:, 1, 1])
-    mean_gx, mean_gy = (j.wts * p.gx).sum(axis=(1, 2)), (j.wts * p.gy).sum(axis=(1, 2))
+    mean_gx, mean_gy = (j.wts * j.gx).sum(axis=(1, 2)), (j.wts * j.gy).sum(axis=(1, 2))
     flip = mean_gx * np.cos(theta) + mean_gy * np.sin(theta) < 0.0
     orientation = np.where(flip, theta + np.pi, theta)
     return np.where(orientation > np.pi, orientation - 2.0 * np.pi, orientation)
@@ -607,80 +936,80 @@ def detect(
     options = FoerstnerOptions() if options is None else options
     if not isinstance(options, FoerstnerOptions):
         raise ValueError(f"options: expected FoerstnerOptions, got {type(options).__name__}")
-    arr = _as_gray(gray)
+    arr, lo, hi = _as_gray(gray)
     level = _check_int("level", level, 0)
     if noise_sigma is not None:
         noise_sigma = _check_nonnegative("noise_sigma", noise_sigma)
     filters = noise_filters(options.sigma_d, noise_kernel)
     height, width = arr.shape
-    if arr.min() == arr.max():
-        log.info("foerstner: level %d (%d x %d px) is constant (value %g): no points", level, width, height, arr.flat[0])
+    if lo == hi:
+        log.info("foerstner: level %d (%d x %d px) is constant (value %g): no points", level, width, height, lo)
         return Points.empty(level)
     sigma_n = max(estimate_noise(arr) if noise_sigma is None else noise_sigma, options.noise_floor)
     w_min = options.precision_factor * noise_w(sigma_n, options.sigma_d, noise_kernel)
 
-    gx, gy = gradients(arr, options.sigma_d)
-    w, q = _maps(gx, gy, options.sigma_i)
-    rows, cols = _candidates(w, q, w_min, options)
+    grads = _padded_gradients(arr.astype(np.float32), options.sigma_d, _patch_reach(options))
+    rows, cols, w, q = _candidates(grads, w_min, options)
     if len(rows) == 0:
         log.info(
             "foerstner: level %d (%d x %d px): no maximum passes q >= %.2f and w >= %.3g (noise %.3g)",
             level, width, height, options.q_min, w_min, sigma_n,
         )
         return Points.empty(level)
-    xy, cov, orientation, keep = _accept(gx, gy, np.stack([cols, rows], -1), sigma_n, filters, options)
+    with _BLAS.limit(limits=1, user_api="blas"):  # small matrix products: threads only cost
+        xy, cov, orientation, keep = _accept(grads, np.stack([cols, rows], -1), (height, width), sigma_n, filters, options)
     log.debug(
         "foerstner: level %d (%d x %d px), noise %.3g, w_min %.3g: %d maxima, %d points",
         level, width, height, sigma_n, w_min, len(rows), len(keep),
     )
     if len(keep) == 0:
         log.info("foerstner: level %d (%d x %d px): no sub-pixel estimate passes its checks", level, width, height)
-    return Points(xy, level, cov, orientation, w[rows[keep], cols[keep]], q[rows[keep], cols[keep]])
+    return Points(xy, level, cov, orientation, w[keep], q[keep])
 
 
-def _candidates(w: np.ndarray, q: np.ndarray, w_min: float, options: FoerstnerOptions) -> tuple[np.ndarray, np.ndarray]:
-    """Rows and columns of the maxima passing the thresholds and the border, strongest first."""
-    height, width = w.shape
-    mask = _local_maxima(w, options.nms_radius) & (q >= options.q_min) & (w >= w_min) & (w > 0.0)
-    border = options.effective_border
-    mask[: min(border, height)] = False
-    mask[max(height - border, 0) :] = False
-    mask[:, : min(border, width)] = False
-    mask[:, max(width - border, 0) :] = False
-    rows, cols = np.nonzero(mask)
-    order = np.argsort(-w[rows, cols], kind="stable")
-    return rows[order], cols[order]
+def _candidates(grads: _Gradients, w_min: float, options: FoerstnerOptions) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Rows, columns, ``w`` and ``q`` of the maxima passing the thresholds and the border, strongest first.
+
+    The maps are computed in float32 (the dtype of the gradients); ``w`` and ``q`` of the
+    candidates are returned as float64.
+    """
+    nxx, nxy, nyy = _tensor(*grads.inner, options.sigma_i)
+    w_map = _w_map(nxx, nxy, nyy)
+    rows, cols = _maxima(w_map, options.nms_radius, w_min, options.effective_border)
+    w = w_map[rows, cols].astype(np.float64)
+    q = _roundness(*(n[rows, cols].astype(np.float64) for n in (nxx, nxy, nyy)))
+    passing = q >= options.q_min
+    rows, cols, w, q = rows[passing], cols[passing], w[passing], q[passing]
+    order = np.argsort(-w, kind="stable")
+    return rows[order], cols[order], w[order], q[order]
 
 
-def _accept(gx: np.ndarray, gy: np.ndarray, pixels: np.ndarray, sigma_n: float, filters, options: FoerstnerOptions):
+def _accept(grads: _Gradients, pixels: np.ndarray, shape: tuple[int, int], sigma_n: float, filters, options: FoerstnerOptions):
     """Sub-pixel estimates of the maxima ``pixels (N, 2)``, strongest first, until ``max_points`` pass.
 
     A point passes if its estimate converged within ``max_shift`` of its maximum, lies in the
-    image, has a predicted standard deviation of at most ``max_std`` and is not within
-    :data:`DUPLICATE_DISTANCE` of a stronger point.
+    image (``shape = (H, W)``), has a predicted standard deviation of at most ``max_std`` and
+    is not within :data:`DUPLICATE_DISTANCE` of a stronger point.
 
     Returns
     -------
     xy : (M, 2), cov : (M, 2, 2), orientation : (M,), keep : (M,) indices into ``pixels``.
     """
-    height, width = gx.shape
-    reach = _patch_reach(options)
-    pad_x, pad_y = np.pad(gx, reach), np.pad(gy, reach)
+    height, width = shape
     xy, cov, orientation, keep = np.zeros((0, 2)), np.zeros((0, 2, 2)), np.zeros(0), np.zeros(0, dtype=np.int64)
     for start in range(0, len(pixels), _CHUNK):
         chunk = pixels[start : start + _CHUNK]
-        center, ok = _refine(pad_x, pad_y, chunk, options)
+        center, ok = _refine(grads, chunk, options)
         ok &= (center[:, 0] >= -0.5) & (center[:, 0] <= width - 0.5) & (center[:, 1] >= -0.5) & (center[:, 1] <= height - 0.5)
         index = np.flatnonzero(ok)
         center = center[index]
-        patches = _window_patches(pad_x, pad_y, center, options)
-        j = _junction(patches, center, options.sigma_i)
-        cov_unit, regular = _covariance_unit(patches, j, filters)
+        j = _junction(grads, center, options)
+        cov_unit, regular = _covariance_unit(j, filters)
         part_cov = cov_unit * sigma_n**2
         ok = regular & (np.linalg.eigvalsh(part_cov)[:, 1] <= options.max_std**2)
         xy = np.concatenate([xy, center[ok]])
         cov = np.concatenate([cov, part_cov[ok]])
-        orientation = np.concatenate([orientation, _orientation(patches, j)[ok]])
+        orientation = np.concatenate([orientation, _orientation(j)[ok]])
         keep = np.concatenate([keep, start + index[ok]])
         pairs = cKDTree(xy).query_pairs(DUPLICATE_DISTANCE, output_type="ndarray")
         unique = np.ones(len(xy), dtype=bool)
@@ -699,6 +1028,8 @@ def detect_pyramid(pyramid: Pyramid, options: FoerstnerOptions | None = None, *,
     ``l`` it is that noise passed through the pyramid's filters, i.e. white noise of the same
     standard deviation shaped by :func:`matching.pyramid.noise_kernel` ``(l, pyramid.sigma)``, so
     the precision threshold and the covariances of every level refer to the same image noise.
+    Each level is searched with ``options.for_level(level shape)``: a smaller integration scale
+    on small levels (see :meth:`FoerstnerOptions.for_level`).
 
     Parameters
     ----------
@@ -717,6 +1048,12 @@ def detect_pyramid(pyramid: Pyramid, options: FoerstnerOptions | None = None, *,
         noise_sigma = estimate_noise(pyramid[0])
     noise_sigma = _check_nonnegative("noise_sigma", noise_sigma)
     return [
-        detect(image, options, noise_sigma=noise_sigma, noise_kernel=pyramid_noise_kernel(level, pyramid.sigma), level=level)
+        detect(
+            image,
+            options.for_level(image.shape),
+            noise_sigma=noise_sigma,
+            noise_kernel=pyramid_noise_kernel(level, pyramid.sigma),
+            level=level,
+        )
         for level, image in enumerate(pyramid.levels)
     ]

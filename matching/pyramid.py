@@ -118,7 +118,8 @@ def _halve(image: np.ndarray, sigma: float) -> np.ndarray:
     if size:
         image = cv2.GaussianBlur(image, (size, size), sigma_gauss, sigmaY=sigma_gauss, borderType=cv2.BORDER_REFLECT_101)
     h, w = image.shape[0] // 2, image.shape[1] // 2
-    return image[: 2 * h, : 2 * w].reshape(h, 2, w, 2).mean(axis=(1, 3))
+    # an exact halving with INTER_AREA is the mean of each 2 x 2 block
+    return cv2.resize(image[: 2 * h, : 2 * w], (w, h), interpolation=cv2.INTER_AREA)
 
 
 def build_pyramid(gray: np.ndarray, *, top_size: float = DEFAULT_TOP_SIZE, sigma: float = DEFAULT_SIGMA) -> Pyramid:

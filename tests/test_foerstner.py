@@ -20,8 +20,13 @@ import math
 
 import numpy as np
 import pytest
+from scipy.ndimage import convolve
+from scipy.signal import convolve2d
 
 from matching.foerstner import (
+    DUPLICATE_DISTANCE,
+    NOISE_SAMPLE_PIXELS,
+    SUBPIXEL_ITERATIONS,
     FoerstnerOptions,
     Points,
     detect,
@@ -34,6 +39,7 @@ from matching.foerstner import (
     noise_w,
 )
 from matching.pyramid import build_pyramid, level_to_level
+from matching.pyramid import noise_kernel as pyramid_noise_kernel
 from matching.synthetic_images import apply_transform, corner_image, make_pair, make_texture, render, similarity_transform
 
 GREY = 1.0 / 255.0
@@ -104,6 +110,9 @@ def repeatability(texture, angle_deg: float, scale: float, noise: float, seed: i
         ("max_shift", 0.0),
         ("max_std", float("nan")),
         ("noise_floor", -1e-3),
+        ("side_per_sigma_i", 0.0),
+        ("side_per_sigma_i", -256.0),
+        ("min_sigma_i", 0.0),
     ],
 )
 def test_options_validation_names_the_field(field, value):
@@ -283,13 +292,16 @@ def test_covariance_scales_with_the_noise_variance(l_corners):
 
 
 def test_quarter_turn_is_exactly_equivariant(texture):
-    """A 90-degree turn permutes the pixels: the same points, turned, with orientations + 90 degrees."""
+    """A 90-degree turn permutes the pixels: the same points, turned, with orientations + 90 degrees.
+
+    Up to the float32 rounding of the gradients and the iteration (measured: 1.1e-5 px, 2e-4
+    degrees, 6e-5 relative in the covariance); the float64 implementation met 1e-6 here."""
     p1, p2, t, inside, j, d = repeatability(texture, 90.0, 1.0, 0.0, 0)
     assert inside.sum() > 300
-    assert d.max() < 1e-6
-    np.testing.assert_allclose(angle_diff_deg(p2.orientation[j], p1.orientation[inside] + np.pi / 2), 0.0, atol=1e-6)
+    assert d.max() < 1e-4
+    np.testing.assert_allclose(angle_diff_deg(p2.orientation[j], p1.orientation[inside] + np.pi / 2), 0.0, atol=2e-3)
     rot = t[:2, :2]
-    np.testing.assert_allclose(p2.cov[j], rot @ p1.cov[inside] @ rot.T, rtol=1e-6, atol=1e-16)
+    np.testing.assert_allclose(p2.cov[j], rot @ p1.cov[inside] @ rot.T, rtol=1e-3, atol=1e-16)
 
 
 def test_repeatability_and_orientation_under_rotation(texture):
@@ -322,6 +334,14 @@ def test_blank_image_gives_no_points_and_logs_why(caplog):
         p = detect(np.full((80, 90), 0.3))
     assert len(p) == 0 and p.xy.shape == (0, 2) and p.cov.shape == (0, 2, 2)
     assert "constant" in caplog.text
+
+
+def test_no_converged_estimate_gives_no_points_and_logs_why(texture, caplog):
+    """Every estimate moves more than max_shift from its maximum: empty batches all the way."""
+    with caplog.at_level(logging.INFO, logger="sfm"):
+        p = detect(render(texture, (120, 120)), FoerstnerOptions(max_shift=1e-3))
+    assert len(p) == 0 and p.cov.shape == (0, 2, 2)
+    assert "no sub-pixel estimate passes" in caplog.text
 
 
 def test_max_points_keeps_the_strongest(x_corners):
@@ -395,10 +415,219 @@ def test_covariance_is_calibrated_on_pyramid_levels():
         assert 1.5 < e.mean() < 2.5, (level, e.mean())
 
 
-def test_detect_pyramid_finds_the_junctions_on_every_level():
+@pytest.mark.parametrize(
+    "side_per_sigma_i, tolerances",
+    # level-0 pixels; measured 0.003, 0.031, 0.032 with the scale rule (sigma_i 2, 1.1, 1.1) and
+    # 0.003, 0.005, 0.22 with sigma_i = 2 on every level (level 2 is slightly biased then)
+    [(256.0, (0.01, 0.06, 0.06)), (None, (0.01, 0.01, 0.3))],
+)
+def test_detect_pyramid_finds_the_junctions_on_every_level(side_per_sigma_i, tolerances):
     corners = corner_image((512, 512), 4, kind="x", spacing=64, edge_sigma=1.0)
-    points = detect_pyramid(build_pyramid(corners.image))
+    points = detect_pyramid(build_pyramid(corners.image), FoerstnerOptions(side_per_sigma_i=side_per_sigma_i))
     assert [p.level for p in points] == [0, 1, 2]
-    for p, tolerance in zip(points, (0.02, 0.02, 0.3)):
+    for p, tolerance in zip(points, tolerances):
         _, d = nearest(corners.xy, p.xy_level0())
         assert (d < tolerance).all(), (p.level, d.max())
+
+
+# ---------------------------------------------------------------------------- scales of small levels
+
+
+def test_for_level_keeps_large_levels_and_shrinks_the_scale_of_small_ones():
+    o = FoerstnerOptions()
+    for shape in ((2048, 3072), (1024, 1536), (512, 768), (480, 640), (512, 512)):
+        assert o.for_level(shape) == o
+    level = o.for_level((256, 384))  # fountain-P11 level 3: sqrt(H W) / 256 = 1.22
+    assert level.sigma_i == pytest.approx(math.sqrt(256 * 384) / 256.0, rel=1e-12)
+    assert level.nms_radius == 1 and level.window_radius == 4
+    assert level.max_points == o.max_points and level.sigma_d == o.sigma_d
+    for shape in ((128, 192), (64, 96), (240, 320), (120, 160)):  # sqrt(H W) / 256 below 1.1
+        assert o.for_level(shape).sigma_i == 1.1 and o.for_level(shape).nms_radius == 1
+    assert o.for_level((300, 400)).sigma_i == pytest.approx(math.sqrt(300 * 400) / 256.0, rel=1e-12)
+    wide = FoerstnerOptions(sigma_i=3.0, nms_radius=4, min_sigma_i=1.5)
+    assert wide.for_level((64, 96)).sigma_i == 1.5 and wide.for_level((64, 96)).nms_radius == 2
+    assert FoerstnerOptions(side_per_sigma_i=None).for_level((64, 96)).sigma_i == 2.0
+
+
+def test_detect_pyramid_uses_the_level_options():
+    corners = corner_image((512, 512), 4, kind="x", spacing=64, edge_sigma=1.0)
+    pyramid = build_pyramid(corners.image)
+    options, sigma = FoerstnerOptions(), 2.0 * GREY
+    points = detect_pyramid(pyramid, options, noise_sigma=sigma)
+    for level, p in enumerate(points):
+        q = detect(pyramid[level], options.for_level(pyramid.shapes[level]), noise_sigma=sigma,
+                   noise_kernel=pyramid_noise_kernel(level, pyramid.sigma), level=level)
+        np.testing.assert_array_equal(p.xy, q.xy)
+        np.testing.assert_array_equal(p.cov, q.cov)
+
+
+def test_small_levels_get_more_points_at_the_same_repeatability():
+    """A 768 x 512 textured pair under a 5-degree similarity: levels 1 to 3 (384 x 256 to 96 x 64).
+
+    Measured (points, repeatability within 1 px, repeated): with the scale rule 1212 / 0.77 / 923,
+    376 / 0.75 / 277, 86 / 0.73 / 61; with sigma_i = 2 on every level 515 / 0.81 / 412,
+    153 / 0.74 / 109, 28 / 0.82 / 23; level 0 is the same."""
+    shape = (512, 768)
+    texture = make_texture((-64.0, -64.0, 832.0, 576.0), 5)
+    t = similarity_transform((383.5, 255.5), 5.0, 0.95)
+    rng = np.random.default_rng(9)
+    p1 = build_pyramid(render(texture, shape) + rng.normal(0.0, GREY, shape))
+    p2 = build_pyramid(render(texture, shape, t) + rng.normal(0.0, GREY, shape))
+    assert p1.shapes[-1] == (64, 96)
+    results = {}
+    for rule in (256.0, None):
+        options = FoerstnerOptions(side_per_sigma_i=rule)
+        a, b = detect_pyramid(p1, options), detect_pyramid(p2, options)
+        per_level = []
+        for level in range(len(p1)):
+            scale = np.diag([2.0**-level, 2.0**-level, 1.0])
+            scale[:2, 2] = 0.5 * 2.0**-level - 0.5  # level_to_level as a matrix
+            mapped = apply_transform(scale @ t @ np.linalg.inv(scale), a[level].xy)
+            h, w = p1.shapes[level]
+            inside = (mapped[:, 0] > 4) & (mapped[:, 0] < w - 5) & (mapped[:, 1] > 4) & (mapped[:, 1] < h - 5)
+            _, d = nearest(mapped[inside], b[level].xy)
+            per_level.append((a[level], (d < 1.0).mean(), (d < 1.0).sum()))
+        results[rule] = per_level
+    ours, fixed = results[256.0], results[None]
+    np.testing.assert_array_equal(ours[0][0].xy, fixed[0][0].xy)
+    for level in (1, 2, 3):
+        (p, rate, repeated), (p_fixed, rate_fixed, repeated_fixed) = ours[level], fixed[level]
+        assert len(p) >= 2.0 * len(p_fixed), level
+        assert repeated >= 2.0 * repeated_fixed, level
+        assert 0.65 < rate < 0.9 and rate > rate_fixed - 0.15, (level, rate, rate_fixed)
+    assert len(ours[3][0]) > 60
+
+
+# ---------------------------------------------------------------------------- against a float64 reference
+
+
+def reference_detect(image: np.ndarray, options: FoerstnerOptions, noise_sigma: float, kernel) -> dict:
+    """A straightforward float64 implementation of the documented pipeline (one point at a time).
+
+    Valid for fewer than 1024 candidates (one chunk of the batched implementation) and no
+    ``max_points`` cut; returns the accepted points strongest first.
+    """
+    gx, gy = gradients(image, options.sigma_d)
+    w, q = interest_maps(image, options)
+    height, width = image.shape
+    # candidates: largest w in the disk, ties to the first in raster order, thresholds, border
+    r = options.nms_radius
+    padded = np.pad(w, r, constant_values=-np.inf)
+    is_max = np.ones_like(w, dtype=bool)
+    for oy in range(-r, r + 1):
+        for ox in range(-r, r + 1):
+            if (oy, ox) == (0, 0) or ox * ox + oy * oy > r * r:
+                continue
+            other = padded[r + oy : r + oy + height, r + ox : r + ox + width]
+            is_max &= (w > other) if (oy < 0 or (oy == 0 and ox < 0)) else (w >= other)
+    w_min = options.precision_factor * noise_w(noise_sigma, options.sigma_d, kernel)
+    b = options.effective_border
+    inner = np.zeros_like(is_max)
+    inner[b : height - b, b : width - b] = True
+    rows, cols = np.nonzero(is_max & inner & (w >= w_min) & (w > 0.0) & (q >= options.q_min))
+    order = np.argsort(-w[rows, cols], kind="stable")
+    rows, cols = rows[order], cols[order]
+    assert len(rows) < 1024
+
+    s2, cut2 = options.sigma_i**2, (3.0 * options.sigma_i) ** 2
+    half = options.window_radius + 1
+    pad = half + int(math.ceil(options.max_shift)) + 2
+    gxp, gyp = np.pad(gx, pad), np.pad(gy, pad)
+
+    def system(x0):
+        c = np.round(x0).astype(int)
+        ys, xs = np.mgrid[c[1] - half : c[1] + half + 1, c[0] - half : c[0] + half + 1]
+        g = np.stack([gxp[ys + pad, xs + pad], gyp[ys + pad, xs + pad]], -1)
+        rv = np.stack([xs - x0[0], ys - x0[1]], -1)
+        r2 = (rv**2).sum(-1)
+        wts = np.exp(-0.5 * r2 / s2) * (r2 <= cut2)
+        gr = (g * rv).sum(-1)
+        n = np.einsum("ij,ija,ijb->ab", wts, g, g)
+        f = np.einsum("ij,ij,ija->a", wts, gr, g)
+        a = n - np.einsum("ij,ij,ija,ijb->ab", wts, gr, g, rv) / s2
+        u = wts[..., None, None] * (gr[..., None, None] * np.eye(2) + g[..., :, None] * rv[..., None, :])
+        return n, f, a, u, wts, g
+
+    smooth, deriv = noise_filters(options.sigma_d, kernel)
+    k_gx, k_gy = np.outer(smooth, deriv), np.outer(deriv, smooth)  # (rows y, columns x)
+    limit = options.max_shift + 0.5
+    xy, cov, orientation, w_out, q_out = [], [], [], [], []
+    for row, col in zip(rows, cols):
+        pixel = np.array([col, row], dtype=np.float64)
+        x, ok, step = pixel.copy(), True, np.zeros(2)
+        for it in range(SUBPIXEL_ITERATIONS):
+            n, f, a, _, _, _ = system(x)
+            m = n if it < 3 else a
+            if abs(np.linalg.det(m)) <= 1e-12 * (abs(m[0, 0]) + abs(m[1, 1])) ** 2:
+                ok = False
+                break
+            step = np.linalg.solve(m, f)
+            shift = x + step - pixel
+            if it >= 6 and (np.abs(shift) > limit).any():  # drifted away
+                ok = False
+                break
+            x = pixel + np.clip(shift, -limit, limit)
+        inside = -0.5 <= x[0] <= width - 0.5 and -0.5 <= x[1] <= height - 0.5
+        if not (ok and np.linalg.norm(step) <= 1e-3 and np.linalg.norm(x - pixel) <= options.max_shift and inside):
+            continue
+        n, _, a, u, wts, g = system(x)
+        v = [convolve2d(u[..., i, 0], k_gx) + convolve2d(u[..., i, 1], k_gy) for i in range(2)]
+        m = np.array([[(v[i] * v[j]).sum() for j in range(2)] for i in range(2)])
+        a_inv = np.linalg.inv(a)
+        c = noise_sigma**2 * a_inv @ m @ a_inv.T
+        if np.sqrt(np.linalg.eigvalsh(c)[1]) > options.max_std:
+            continue
+        theta = 0.5 * math.atan2(2.0 * n[0, 1], n[0, 0] - n[1, 1])
+        mean_g = np.einsum("ij,ija->a", wts, g)
+        if mean_g @ [math.cos(theta), math.sin(theta)] < 0.0:
+            theta += math.pi
+        xy.append(x), cov.append(c), orientation.append(theta - 2.0 * math.pi if theta > math.pi else theta)
+        w_out.append(w[row, col]), q_out.append(q[row, col])
+    xy = np.array(xy)
+    # one chunk: a point is dropped if a stronger point that passed is within DUPLICATE_DISTANCE
+    d = np.linalg.norm(xy[:, None] - xy[None], axis=2)
+    keep = ~np.any(np.triu(d < DUPLICATE_DISTANCE, 1), axis=0)
+    return {k: np.array(v)[keep] for k, v in
+            (("xy", xy), ("cov", cov), ("orientation", orientation), ("w", w_out), ("q", q_out))}
+
+
+@pytest.mark.parametrize("level", [0, 1])
+def test_fast_path_equals_a_float64_reference(texture, level):
+    """Level 0: a 200 x 200 texture with white noise; level 1: its pyramid level (shaped noise).
+
+    Measured (float32 gradients and iteration against float64): positions within 4e-6 px
+    (median 4e-7), covariances within 8e-6 relative, orientations within 1.2e-4 degrees."""
+    image = render(texture, (200, 200)) + np.random.default_rng(10).normal(0.0, 2.0 * GREY, (200, 200))
+    kernel = None
+    if level:
+        image, kernel = np.asarray(build_pyramid(image, top_size=50.0)[1]), pyramid_noise_kernel(1)
+    options = FoerstnerOptions(max_points=100000)
+    sigma = 2.0 * GREY
+    fast = detect(image, options, noise_sigma=sigma, noise_kernel=kernel)
+    ref = reference_detect(image, options, sigma, kernel)
+    assert len(fast) == len(ref["xy"]) > (150 if level == 0 else 40)
+    j, d = nearest(ref["xy"], fast.xy)
+    np.testing.assert_array_equal(np.sort(j), np.arange(len(fast)))  # one to one
+    assert d.max() < 2e-5 and np.median(d) < 2e-6
+    scale = np.abs(ref["cov"]).max(axis=(1, 2))[:, None, None]
+    assert (np.abs(fast.cov[j] - ref["cov"]) / scale).max() < 5e-5
+    assert angle_diff_deg(fast.orientation[j], ref["orientation"]).max() < 1e-3
+    np.testing.assert_allclose(fast.w[j], ref["w"], rtol=1e-5)
+    np.testing.assert_allclose(fast.q[j], ref["q"], rtol=0, atol=1e-5)
+
+
+def test_noise_estimate_of_a_large_image_is_sampled():
+    """Above NOISE_SAMPLE_PIXELS a grid of tiles is used: the same estimate within the sampling error."""
+    rng = np.random.default_rng(11)
+    sigma = 0.01
+    ys, xs = np.mgrid[0:900, 0:1200]
+    image = 0.3 + 0.4 * ((xs // 150 + ys // 150) % 2) + 1e-4 * xs + rng.normal(0.0, sigma, (900, 1200))
+    assert image.size > 2 * NOISE_SAMPLE_PIXELS
+    sampled = estimate_noise(image)
+    # the documented estimator over the whole interior
+    response = convolve(image, np.outer([1.0, -2.0, 1.0], [1.0, -2.0, 1.0]), mode="mirror")[3:-3, 3:-3]
+    gx, gy = gradients(image, 1.0)
+    g2 = (gx * gx + gy * gy)[3:-3, 3:-3]
+    full = 1.4826 * np.median(np.abs(response[g2 <= np.median(g2)])) / 6.0
+    assert abs(full / sigma - 1.0) < 0.01
+    assert abs(sampled / full - 1.0) < 0.02

@@ -7,6 +7,7 @@ import math
 import cv2
 import numpy as np
 import pytest
+from scipy.ndimage import convolve1d
 
 from matching.pyramid import DEFAULT_TOP_SIZE, Pyramid, build_pyramid, level_to_level, noise_kernel, pyramid_shapes
 
@@ -72,6 +73,23 @@ def test_odd_sized_image_drops_the_last_row_and_column():
     expected = 0.01 * (2.0 * np.arange(109) + 0.5)
     # away from the reflected border the ramp is reproduced exactly on the new grid
     np.testing.assert_allclose(pyramid[1][:, 3:-3], np.tile(expected[3:-3], (69, 1)), rtol=0, atol=1e-12)
+
+
+def test_levels_equal_a_straightforward_blur_and_block_mean():
+    """Reference: separable sampled Gaussian (scipy, mirrored border) of std sqrt(1 - 1/4), then 2 x 2 means."""
+    image = np.random.default_rng(2).random((401, 353))
+    pyramid = build_pyramid(image)
+    assert pyramid.shapes == ((401, 353), (200, 176), (100, 88))
+    sigma_g = math.sqrt(1.0 - 0.25)
+    radius = int(math.ceil(3.0 * sigma_g))
+    taps = np.exp(-0.5 * (np.arange(-radius, radius + 1) / sigma_g) ** 2)
+    taps /= taps.sum()
+    expected = image
+    for level in range(1, len(pyramid)):
+        blurred = convolve1d(convolve1d(expected, taps, axis=0, mode="mirror"), taps, axis=1, mode="mirror")
+        h, w = blurred.shape[0] // 2, blurred.shape[1] // 2
+        expected = blurred[: 2 * h, : 2 * w].reshape(h, 2, w, 2).mean(axis=(1, 3))
+        np.testing.assert_allclose(pyramid[level], expected, rtol=0, atol=1e-14)
 
 
 def test_nyquist_checkerboard_vanishes_on_level_1():

@@ -1,0 +1,635 @@
+"""Matching an image pair down the pyramid after Mayer (2008), with the relative orientation on every level.
+
+:func:`prepare_image` builds the pyramid of an image and runs the Förstner operator on every level
+(:class:`ImageFeatures`, computed once per image and shared by all the pairs it is in; the
+rotation-normalized correlation patches of each level are cached in it on first use).
+:func:`match_pair` then matches two prepared images:
+
+1. **Start level.** The coarsest pyramid level on which both images have at least
+   ``PairOptions.start_min_points`` Förstner points (Mayer extracts points "at a resolution of about
+   100 x 100 pixels"; the top level of our pyramids often has too few points for a reliable
+   orientation, so we start lower when it does). If no level has that many, the level with the
+   most points (the smaller count of the two images) is used; if the orientation fails there, the
+   next finer level is tried (``start_attempts`` levels in all). On it, every point of image 1 is
+   correlated with every point of image 2 (patches normalized by the point's orientation, the
+   eigenvector of the structure tensor); mutual best matches with a correlation coefficient (CCC)
+   of at least ``min_ccc`` = 0.5 are candidates. Each candidate is checked by affine least-squares
+   matching (LSM; kept with CCC >= 0.8 and an estimated accuracy ``sigma`` <= 0.1 px of that level,
+   :class:`matching.lsm.LsmOptions`), and the relative orientation is estimated robustly on the
+   LSM positions with :func:`sfm.geometry.two_view.estimate_two_view` (five-point RANSAC, GRIC),
+   the cameras scaled to the level (``camera.scaled(0.5**l)``, which follows the same pixel-centre
+   convention as :func:`matching.pyramid.level_to_level`).
+2. **Down the pyramid.** On each finer level down to ``finest_level``, a point ``j`` of image 2
+   is a candidate for point ``i`` of image 1 only within the *epipolar band* of ``i`` under the
+   essential matrix of the previous level (half width ``band_px`` pixels of this level, widened to
+   ``band_sigmas`` times the previous level's RMS Sampson error carried to this level), and within
+   the *disparity window* predicted from the inlier matches of the previous level: the median
+   displacement of its ``window_neighbors`` nearest coarser matches, radius ``window_px`` pixels
+   of this level plus ``window_spread`` times the spread of those displacements (the 90th
+   percentile over the points, so one radius per level). All of this is done on undistorted pixel
+   coordinates of the level, where the epipolar lines are straight. The mutual best candidates
+   (CCC >= ``min_ccc``) go through LSM, started with the affine part of the nearest coarser match,
+   and the orientation is estimated again on the level's LSM matches; each level's orientation is
+   more precise than the last (Mayer: images over 1 Mpixel are oriented again on a finer level).
+   The levels above ``finest_level`` only guide the next one, so there only the strongest
+   ``guide_max_points`` points of each image are matched. A level that yields fewer than
+   ``min_matches`` inliers or no orientation ends the descent; the previous level is then the last
+   matched level.
+3. **Level 0.** By default level 0 itself is matched as in 2. (its Förstner points are there
+   anyway), with a larger LSM template than on the coarser levels (``lsm_level0``: 25 x 25 pixels;
+   the precision of a match grows with its template, and the full-resolution corners are small).
+   With ``finest_level > 0`` the inlier matches of the last matched level are instead carried to
+   the next finer level and tracked down by LSM on every level
+   (:func:`matching.tracking.track_to_level0`, the template centred on the carried point of
+   image 1), with ``lsm_level0`` on level 0. Either way the final orientation is estimated on the
+   level-0 matches with the original cameras, and its inliers are the matches returned.
+
+   LSM converges linearly here (about 0.4 of the error is left after each Gauss-Newton step on
+   real images), so its iterations dominate the run time; the defaults stop at a step of 0.01 px
+   (the accuracy of good matches is 0.03 to 0.05 px) after at most 15 (coarser levels) or 20
+   (level 0) iterations.
+
+A pair that cannot be matched or oriented (no points, too few matches, no essential matrix) gives
+a :class:`PairMatches` with zero matches and the reason in ``report["reason"]`` (also logged on
+the ``"sfm"`` logger); only invalid arguments raise :class:`ValueError`.
+
+Lengths are in pixels of the level concerned unless said otherwise; returned positions and
+covariances are in level-0 pixels (centre of the top-left pixel at (0, 0), :mod:`sfm.conventions`).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from numbers import Integral
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from matching.correlation import extract_patches, initial_affine, match_all, match_guided, normalize_patches
+from matching.foerstner import FoerstnerOptions, Points, detect_pyramid
+from matching.image_io import Image
+from matching.lsm import LsmOptions, least_squares_match
+from matching.pyramid import DEFAULT_SIGMA, DEFAULT_TOP_SIZE, Pyramid, build_pyramid, level_to_level
+from matching.tracking import TrackOptions, to_finer_level, track_to_level0
+from sfm.geometry.camera import Camera
+from sfm.geometry.essential import homogeneous
+from sfm.geometry.two_view import TwoViewOptions, TwoViewResult, estimate_two_view
+from sfm.validation import in_range, positive
+
+log = logging.getLogger("sfm")
+
+#: Quantile of the per-point spread of the neighbours' displacements that sets a level's window radius.
+WINDOW_SPREAD_QUANTILE = 0.9
+
+
+def _check_int(name: str, value, minimum: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, Integral) or value < minimum:
+        raise ValueError(f"{name}: must be an integer >= {minimum}, got {value!r}")
+    return int(value)
+
+
+def _check_type(name: str, value, kind: type) -> None:
+    if not isinstance(value, kind):
+        raise ValueError(f"{name}: expected {kind.__name__}, got {type(value).__name__}")
+
+
+# --------------------------------------------------------------------------- features of one image
+
+
+@dataclass(frozen=True)
+class FeatureOptions:
+    """Options of :func:`prepare_image`.
+
+    Attributes
+    ----------
+    top_size : geometric-mean side of the top pyramid level, pixels (:func:`matching.pyramid.build_pyramid`)
+    pyramid_sigma : anti-aliasing filter of each halving, pixels of the finer level (>= 0.5)
+    foerstner : options of the Förstner operator, used on every level
+    noise_sigma : standard deviation of the level-0 image noise, grey values; ``None`` estimates it
+    """
+
+    top_size: float = DEFAULT_TOP_SIZE
+    pyramid_sigma: float = DEFAULT_SIGMA
+    foerstner: FoerstnerOptions = field(default_factory=FoerstnerOptions)
+    noise_sigma: float | None = None
+
+    def __post_init__(self) -> None:
+        positive("top_size", self.top_size)
+        in_range("pyramid_sigma", self.pyramid_sigma, 0.5, np.inf)
+        _check_type("foerstner", self.foerstner, FoerstnerOptions)
+        if self.noise_sigma is not None:
+            in_range("noise_sigma", self.noise_sigma, 0.0, np.inf)
+
+
+@dataclass(frozen=True, eq=False)
+class ImageFeatures:
+    """The pyramid of one image with the Förstner points of every level.
+
+    Attributes
+    ----------
+    pyramid : the image pyramid, level 0 = the original grey image
+    points : one :class:`matching.foerstner.Points` per level, coordinates of that level
+    seconds : wall time of :func:`prepare_image` (pyramid and points)
+    """
+
+    pyramid: Pyramid
+    points: tuple[Points, ...]
+    seconds: float = 0.0
+    _descriptors: dict = field(default_factory=dict, repr=False)
+
+    def __post_init__(self) -> None:
+        _check_type("pyramid", self.pyramid, Pyramid)
+        if len(self.points) != len(self.pyramid):
+            raise ValueError(f"points: expected one Points per pyramid level ({len(self.pyramid)}), "
+                             f"got {len(self.points)}")
+        for level, pts in enumerate(self.points):
+            _check_type(f"points[{level}]", pts, Points)
+            if pts.level != level:
+                raise ValueError(f"points[{level}]: holds the points of level {pts.level}")
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """``(H, W)`` of level 0."""
+        return self.pyramid[0].shape
+
+    def descriptors(self, level: int, size: int) -> tuple[np.ndarray, np.ndarray]:
+        """Rotation-normalized, zero-mean unit-norm patches of the points of ``level`` (cached).
+
+        Parameters
+        ----------
+        level : pyramid level
+        size : odd patch side, pixels of the level
+
+        Returns
+        -------
+        descriptors : (N, size * size), zero rows where not valid
+        valid : (N,) the patch lies inside the image and is not constant
+        """
+        key = (_check_int("level", level, 0), _check_int("size", size, 3))
+        if level >= len(self.pyramid):
+            raise ValueError(f"level: the pyramid has levels 0..{len(self.pyramid) - 1}, got {level}")
+        if key not in self._descriptors:
+            pts = self.points[level]
+            patches, valid = extract_patches(self.pyramid[level], pts.xy, pts.orientation, size)
+            self._descriptors[key] = normalize_patches(patches, valid)
+        return self._descriptors[key]
+
+
+def prepare_image(image_or_gray: Image | np.ndarray, options: FeatureOptions | None = None) -> ImageFeatures:
+    """Pyramid and Förstner points of every level of one image.
+
+    Parameters
+    ----------
+    image_or_gray : a :class:`matching.image_io.Image` (its ``gray`` is used) or an (H, W) grey
+        image with values in [0, 1]
+    options : :class:`FeatureOptions`
+
+    Returns
+    -------
+    :class:`ImageFeatures` (the correlation patches are computed on first use by :func:`match_pair`)
+    """
+    opt = FeatureOptions() if options is None else options
+    _check_type("options", opt, FeatureOptions)
+    gray = image_or_gray.gray if isinstance(image_or_gray, Image) else image_or_gray
+    t0 = time.perf_counter()
+    pyramid = build_pyramid(gray, top_size=opt.top_size, sigma=opt.pyramid_sigma)
+    points = detect_pyramid(pyramid, opt.foerstner, noise_sigma=opt.noise_sigma)
+    seconds = time.perf_counter() - t0
+    log.debug("prepare_image: %s, %s points per level, %.2f s", pyramid.shapes[0], [len(p) for p in points], seconds)
+    return ImageFeatures(pyramid, tuple(points), seconds)
+
+
+# --------------------------------------------------------------------------- pair options and result
+
+
+@dataclass(frozen=True)
+class PairOptions:
+    """Options of :func:`match_pair` (lengths in pixels of the level they are used on).
+
+    Attributes
+    ----------
+    start_min_points : points per image the start level needs at least (the coarsest such level is used)
+    finest_level : the finest level matched by correlation; the matches of the last matched level are
+        tracked to level 0 by LSM when it is above 0 (0: match on level 0 itself)
+    start_attempts : levels tried as the start, from the start level down (a start level whose
+        orientation fails hands over to the next finer one)
+    patch_size : odd side of the correlation patches, pixels
+    min_ccc : smallest correlation coefficient of a candidate (Mayer: 0.5, loose; LSM checks again)
+    half_turn : also correlate with patch 2 turned by 180 degrees (orientations are modulo pi)
+    band_px : smallest half width of the epipolar band, pixels
+    band_sigmas : the band is at least this many times the previous level's RMS Sampson error
+        carried to this level (doubled per level)
+    window_neighbors : coarser matches that predict the displacement of a point (0: no window)
+    window_px : smallest radius of the disparity window, pixels
+    window_spread : the radius adds this many times the 90th percentile of the spread of the
+        neighbours' displacements (largest distance from their median), carried to this level
+    guide_max_points : on the guided levels above ``finest_level`` only the strongest this many
+        points of each image are matched (``None``: all); those levels serve the orientation and the
+        displacement prior of the next level, for which a thousand matches are plenty
+    min_matches : a level with fewer inliers than this ends the descent (and fails the pair on the
+        start level)
+    lsm : least-squares matching on the levels above 0 (thresholds in pixels of that level)
+    lsm_level0 : least-squares matching on level 0, by matching or tracking (a larger template than
+        on the coarser levels: the finest level's corners are small, and their precision grows
+        with the template)
+    two_view : robust relative orientation on every level (``max_error_px`` in pixels of that level)
+    """
+
+    start_min_points: int = 150
+    finest_level: int = 0
+    start_attempts: int = 2
+    patch_size: int = 15
+    min_ccc: float = 0.5
+    half_turn: bool = True
+    band_px: float = 2.0
+    band_sigmas: float = 3.0
+    window_neighbors: int = 8
+    window_px: float = 6.0
+    window_spread: float = 2.0
+    guide_max_points: int | None = 1000
+    min_matches: int = 30
+    lsm: LsmOptions = field(default_factory=lambda: LsmOptions(tolerance=0.01, max_iterations=15))
+    lsm_level0: LsmOptions = field(
+        default_factory=lambda: LsmOptions(patch_size=25, tolerance=0.01, max_iterations=20))
+    two_view: TwoViewOptions = field(default_factory=TwoViewOptions)
+
+    def __post_init__(self) -> None:
+        _check_int("start_min_points", self.start_min_points, 5)
+        _check_int("finest_level", self.finest_level, 0)
+        _check_int("start_attempts", self.start_attempts, 1)
+        if _check_int("patch_size", self.patch_size, 3) % 2 == 0:
+            raise ValueError(f"patch_size: must be odd, got {self.patch_size!r}")
+        in_range("min_ccc", self.min_ccc, -1.0, 1.0)
+        if not isinstance(self.half_turn, bool):
+            raise ValueError(f"half_turn: expected a bool, got {self.half_turn!r}")
+        positive("band_px", self.band_px)
+        in_range("band_sigmas", self.band_sigmas, 0.0, np.inf)
+        _check_int("window_neighbors", self.window_neighbors, 0)
+        positive("window_px", self.window_px)
+        in_range("window_spread", self.window_spread, 0.0, np.inf)
+        if self.guide_max_points is not None:
+            _check_int("guide_max_points", self.guide_max_points, 5)
+        _check_int("min_matches", self.min_matches, 5)
+        _check_type("lsm", self.lsm, LsmOptions)
+        _check_type("lsm_level0", self.lsm_level0, LsmOptions)
+        _check_type("two_view", self.two_view, TwoViewOptions)
+
+
+@dataclass(frozen=True, eq=False)
+class PairMatches:
+    """The accepted matches of a pair (N matches, the inliers of the final orientation).
+
+    Attributes
+    ----------
+    x1 : (N, 2) level-0 pixels in image 1 (LSM template centres)
+    x2 : (N, 2) level-0 pixels in image 2
+    cov2 : (N, 2, 2) level-0 px^2, LSM covariance of ``x2`` relative to ``x1``
+    ccc : (N,) LSM correlation coefficient on level 0
+    sigma : (N,) level-0 pixels, ``sqrt(largest eigenvalue of cov2)``
+    index1 : (N,) index of the match's Förstner point in ``features1.points[level]``
+    index2 : (N,) index of the match's Förstner point in ``features2.points[level]``
+    level : (N,) pyramid level on which the match was found by correlation
+    two_view : the final orientation, estimated on the ``report["final"]["candidates"]`` level-0
+        matches of which ``x1, x2`` are the inliers (``two_view.inlier_mask`` selects them); None
+        when the pair failed before it
+    report : JSON-ready decisions, counts and timings per level; ``report["reason"]`` says why a
+        pair has no matches (absent on success)
+    """
+
+    x1: np.ndarray
+    x2: np.ndarray
+    cov2: np.ndarray
+    ccc: np.ndarray
+    sigma: np.ndarray
+    index1: np.ndarray
+    index2: np.ndarray
+    level: np.ndarray
+    two_view: TwoViewResult | None
+    report: dict
+
+    def __len__(self) -> int:
+        return len(self.x1)
+
+    @property
+    def success(self) -> bool:
+        """The pair was oriented and has matches."""
+        return len(self) > 0
+
+    @staticmethod
+    def failed(report: dict, reason: str, two_view: TwoViewResult | None = None) -> "PairMatches":
+        """No matches, with ``reason`` recorded in ``report`` (and logged)."""
+        log.info("match_pair: no matches: %s", reason)
+        report["reason"] = reason
+        idx = np.zeros(0, np.intp)
+        return PairMatches(np.zeros((0, 2)), np.zeros((0, 2)), np.zeros((0, 2, 2)), np.zeros(0), np.zeros(0),
+                           idx, idx.copy(), idx.copy(), two_view, report)
+
+
+# --------------------------------------------------------------------------- one level
+
+
+@dataclass(frozen=True, eq=False)
+class _LevelMatches:
+    """LSM-checked matches of one level (M), positions in pixels of that level."""
+
+    level: int
+    i1: np.ndarray  # (M,) point indices on the level
+    i2: np.ndarray
+    x1: np.ndarray  # (M, 2) image-1 template centres
+    x2: np.ndarray  # (M, 2) LSM positions in image 2
+    A: np.ndarray  # (M, 2, 2) LSM affine parts
+    cov: np.ndarray  # (M, 2, 2)
+    ccc: np.ndarray  # (M,)
+    sigma: np.ndarray  # (M,)
+
+    def subset(self, mask: np.ndarray) -> "_LevelMatches":
+        names = ("i1", "i2", "x1", "x2", "A", "cov", "ccc", "sigma")
+        return _LevelMatches(self.level, *(getattr(self, f)[mask] for f in names))
+
+
+def _lsm_check(f1: ImageFeatures, f2: ImageFeatures, level: int, i1: np.ndarray, i2: np.ndarray, A0: np.ndarray,
+               options: PairOptions) -> _LevelMatches:
+    """LSM of the correlation candidates ``(i1, i2)`` started at the Förstner points with ``A0 (M, 2, 2)``;
+    returns the successful ones."""
+    x1 = f1.points[level].xy[i1]
+    res = least_squares_match(f1.pyramid[level], f2.pyramid[level], x1, f2.points[level].xy[i2], A0,
+                              options.lsm_level0 if level == 0 else options.lsm)
+    ok = res.success
+    return _LevelMatches(level, i1[ok], i2[ok], x1[ok], res.x2[ok], res.A[ok], res.cov[ok], res.ccc[ok], res.sigma[ok])
+
+
+def _orient(x1: np.ndarray, x2: np.ndarray, camera1: Camera, camera2: Camera, options: PairOptions,
+            rng: np.random.Generator) -> TwoViewResult | None:
+    """Robust relative orientation, or None when there are too few matches to try."""
+    if len(x1) < max(5, options.min_matches):
+        return None
+    return estimate_two_view(x1, x2, camera1, camera2, options.two_view, rng)
+
+
+def _fundamental(E: np.ndarray, camera1: Camera, camera2: Camera) -> np.ndarray:
+    """``F = K2^-T E K1^-1`` for undistorted pixels of the two cameras."""
+    return np.linalg.inv(camera2.K).T @ E @ np.linalg.inv(camera1.K)
+
+
+def _neighbour_prior(u1: np.ndarray, coarse_u1: np.ndarray, coarse_u2: np.ndarray,
+                     k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Displacement predicted for points ``u1 (N, 2)`` by the median of their ``k`` nearest coarser
+    matches ``coarse_u1 -> coarse_u2`` (M, 2), the spread of those displacements (N,) (largest
+    distance from the median) and the index of the nearest coarser match (N,)."""
+    k = min(k, len(coarse_u1))
+    _, nn = cKDTree(coarse_u1).query(u1, k=k)
+    nn = nn.reshape(len(u1), k)
+    disp = (coarse_u2 - coarse_u1)[nn]  # (N, k, 2)
+    median = np.median(disp, axis=1)
+    spread = np.linalg.norm(disp - median[:, None], axis=2).max(axis=1)
+    return median, spread, nn[:, 0]
+
+
+def _guided_level(f1: ImageFeatures, f2: ImageFeatures, level: int, prev: _LevelMatches, prev_result: TwoViewResult,
+                  cams1: list[Camera], cams2: list[Camera], options: PairOptions) -> tuple[_LevelMatches, dict]:
+    """Guided correlation + LSM on ``level`` from the inlier matches ``prev`` of the next coarser level."""
+    p1, p2 = f1.points[level], f2.points[level]
+    info: dict = {"points": [len(p1), len(p2)]}
+    c1, c2 = cams1[level], cams2[level]
+    u1, u2 = c1.undistort_points(p1.xy), c2.undistort_points(p2.xy)
+    ok1, ok2 = np.isfinite(u1).all(axis=1), np.isfinite(u2).all(axis=1)
+    u1, u2 = np.where(ok1[:, None], u1, 0.0), np.where(ok2[:, None], u2, 0.0)
+    d1, v1 = f1.descriptors(level, options.patch_size)
+    d2, v2 = f2.descriptors(level, options.patch_size)
+    v1, v2 = v1 & ok1, v2 & ok2
+    if level > options.finest_level and options.guide_max_points is not None:  # points are strongest first
+        v1 = v1 & (np.arange(len(v1)) < options.guide_max_points)
+        v2 = v2 & (np.arange(len(v2)) < options.guide_max_points)
+
+    steps = prev.level - level
+    band = max(options.band_px, options.band_sigmas * prev_result.sampson_rms_px * 2.0**steps)
+    lines = homogeneous(u1) @ _fundamental(prev_result.E, c1, c2).T
+    info["band_px"] = round(band, 3)
+    guide: dict = {"lines": lines, "band": band}
+    # the coarser matches on this level's undistorted pixels
+    cu1 = c1.undistort_points(level_to_level(prev.x1, prev.level, level))
+    cu2 = c2.undistort_points(level_to_level(prev.x2, prev.level, level))
+    good = np.isfinite(cu1).all(axis=1) & np.isfinite(cu2).all(axis=1)
+    cu1, cu2 = cu1[good], cu2[good]
+    coarse_A = prev.A[good]
+    median, spread, nearest = _neighbour_prior(u1, cu1, cu2, max(options.window_neighbors, 1))
+    if options.window_neighbors > 0:
+        radius = options.window_px
+        if v1.any():
+            radius += options.window_spread * float(np.quantile(spread[v1], WINDOW_SPREAD_QUANTILE))
+        guide.update(predicted=u1 + median, radius=radius)
+        info["window_px"] = round(radius, 3)
+    t0 = time.perf_counter()
+    m = match_guided(d1, d2, u2, valid1=v1, valid2=v2, min_ccc=options.min_ccc, half_turn=options.half_turn, **guide)
+    info["correlated"] = len(m.i1)
+    info["seconds_correlation"] = round(time.perf_counter() - t0, 4)
+    t0 = time.perf_counter()
+    matches = _lsm_check(f1, f2, level, m.i1, m.i2, coarse_A[nearest[m.i1]], options)
+    info["lsm_ok"] = len(matches.i1)
+    info["seconds_lsm"] = round(time.perf_counter() - t0, 4)
+    return matches, info
+
+
+def _start_level(f1: ImageFeatures, f2: ImageFeatures, options: PairOptions) -> int | None:
+    """The coarsest common level >= ``finest_level`` where both images have ``start_min_points``,
+    else the one with the most points; None when no level is at or above ``finest_level``."""
+    levels = list(range(options.finest_level, min(len(f1.pyramid), len(f2.pyramid))))
+    if not levels:
+        return None
+    counts = [min(len(f1.points[lv]), len(f2.points[lv])) for lv in levels]
+    enough = [lv for lv, n in zip(levels, counts) if n >= options.start_min_points]
+    return max(enough) if enough else levels[int(np.argmax(counts))]
+
+
+def _start_matches(f1: ImageFeatures, f2: ImageFeatures, level: int,
+                   options: PairOptions) -> tuple[_LevelMatches, dict]:
+    """All-against-all correlation + LSM on the start level."""
+    p1, p2 = f1.points[level], f2.points[level]
+    info: dict = {"points": [len(p1), len(p2)]}
+    d1, v1 = f1.descriptors(level, options.patch_size)
+    d2, v2 = f2.descriptors(level, options.patch_size)
+    t0 = time.perf_counter()
+    m = match_all(d1, d2, v1, v2, min_ccc=options.min_ccc, half_turn=options.half_turn)
+    info["correlated"] = len(m.i1)
+    info["seconds_correlation"] = round(time.perf_counter() - t0, 4)
+    t0 = time.perf_counter()
+    A0 = initial_affine(p1.orientation[m.i1], p2.orientation[m.i2], m.flipped)
+    matches = _lsm_check(f1, f2, level, m.i1, m.i2, A0, options)
+    info["lsm_ok"] = len(matches.i1)
+    info["seconds_lsm"] = round(time.perf_counter() - t0, 4)
+    return matches, info
+
+
+def _record_orientation(info: dict, result: TwoViewResult | None, t0: float) -> None:
+    info["seconds_orientation"] = round(time.perf_counter() - t0, 4)
+    if result is None:
+        info["decision"] = "too few matches"
+        return
+    info.update(decision=result.decision, inliers=result.num_inliers, sampson_rms_px=round(result.sampson_rms_px, 4))
+
+
+def _start_attempt(f1: ImageFeatures, f2: ImageFeatures, level: int, camera1: Camera, camera2: Camera,
+                   options: PairOptions, rng: np.random.Generator, report: dict):
+    """Match and orient ``level`` without guidance (cameras of that level); the level's record is
+    appended to ``report["levels"]``.
+
+    Returns
+    -------
+    matches : the LSM matches of the level (None without points)
+    result : their orientation (None when there were too few to try)
+    why : "" on success, else why the level gave no orientation
+    """
+    counts = [len(f1.points[level]), len(f2.points[level])]
+    if min(counts) < 5:
+        report["levels"].append({"level": level, "guided": False, "points": counts})
+        return None, None, f"too few Förstner points on the start level {level}: {counts}"
+    matches, info = _start_matches(f1, f2, level, options)
+    info = {"level": level, "guided": False, **info}
+    report["levels"].append(info)
+    t0 = time.perf_counter()
+    result = _orient(matches.x1, matches.x2, camera1, camera2, options, rng)
+    _record_orientation(info, result, t0)
+    if result is None or not result.success or result.num_inliers < options.min_matches:
+        why = "too few LSM matches" if result is None else result.message or f"{result.num_inliers} inliers"
+        log.info("match_pair: no orientation on the start level %d (%s)", level, why)
+        return matches, result, f"no orientation on the start level {level}: {why}"
+    return matches, result, ""
+
+
+# --------------------------------------------------------------------------- the pair
+
+
+def _check_camera(name: str, camera, features: ImageFeatures) -> None:
+    _check_type(name, camera, Camera)
+    if (camera.height, camera.width) != features.shape:
+        raise ValueError(f"{name}: is {camera.width} x {camera.height} px, "
+                         f"the image is {features.shape[1]} x {features.shape[0]} px")
+
+
+def match_pair(features1: ImageFeatures, features2: ImageFeatures, camera1: Camera, camera2: Camera,
+               options: PairOptions | None = None, rng: np.random.Generator | None = None) -> PairMatches:
+    """Match and orient an image pair down the pyramid (see the module docstring).
+
+    Parameters
+    ----------
+    features1, features2 : from :func:`prepare_image`
+    camera1, camera2 : the cameras of the level-0 images (same size as them)
+    options : :class:`PairOptions`
+    rng : seeded generator for the robust estimation (default: from ``options.two_view.seed``)
+
+    Returns
+    -------
+    :class:`PairMatches`: the inliers of the final orientation, on level 0; zero matches and
+    ``report["reason"]`` when the pair cannot be matched or oriented.
+    """
+    opt = PairOptions() if options is None else options
+    _check_type("options", opt, PairOptions)
+    _check_type("features1", features1, ImageFeatures)
+    _check_type("features2", features2, ImageFeatures)
+    _check_camera("camera1", camera1, features1)
+    _check_camera("camera2", camera2, features2)
+    rng = np.random.default_rng(opt.two_view.seed) if rng is None else rng
+    _check_type("rng", rng, np.random.Generator)
+    t_start = time.perf_counter()
+    report: dict = {"levels": []}
+
+    def done(result: PairMatches) -> PairMatches:
+        report["seconds"] = round(time.perf_counter() - t_start, 4)
+        return result
+
+    start = _start_level(features1, features2, opt)
+    if start is None:
+        return done(PairMatches.failed(report, f"finest_level {opt.finest_level} is above the pyramids' common levels"))
+    cams1 = [camera1.scaled(0.5**lv) for lv in range(start + 1)]
+    cams2 = [camera2.scaled(0.5**lv) for lv in range(start + 1)]
+    why = ""
+    for attempt in range(start, max(start - opt.start_attempts, opt.finest_level - 1), -1):
+        matches, result, why = _start_attempt(features1, features2, attempt, cams1[attempt], cams2[attempt], opt, rng,
+                                              report)
+        if not why:
+            break
+    if why:
+        return done(PairMatches.failed(report, why, result))
+    start = report["start_level"] = attempt
+    last_all, last_result = matches, result
+    last = matches.subset(result.inlier_mask)
+
+    for level in range(start - 1, opt.finest_level - 1, -1):
+        t_level = time.perf_counter()
+        matches, info = _guided_level(features1, features2, level, last, last_result, cams1, cams2, opt)
+        info = {"level": level, "guided": True, **info}
+        report["levels"].append(info)
+        t0 = time.perf_counter()
+        result = _orient(matches.x1, matches.x2, cams1[level], cams2[level], opt, rng)
+        _record_orientation(info, result, t0)
+        info["seconds"] = round(time.perf_counter() - t_level, 4)
+        if result is None or not result.success or result.num_inliers < opt.min_matches:
+            info["stopped"] = True
+            log.info("match_pair: descent stopped on level %d (%s); level %d is the last matched", level,
+                     info["decision"] if result is None else result.message, last.level)
+            break
+        last_all, last_result = matches, result
+        last = matches.subset(result.inlier_mask)
+    report["last_level"] = last.level
+    return done(_finish(features1, features2, last_all, last_result, camera1, camera2, opt, rng, report))
+
+
+def _track(f1: ImageFeatures, f2: ImageFeatures, last: _LevelMatches, options: PairOptions):
+    """The matches ``last`` carried to level 0, tracked by LSM (``options.lsm``) on the levels between.
+
+    Returns
+    -------
+    x1, x2 : (M, 2) level-0 pixels, the carried template centres and the tracked positions
+    A : (M, 2, 2) affine parts
+    alive : (M,) the track passed every level above 0
+    failed : level (str) -> tracks lost there
+    """
+    if last.level == 1:
+        x1, x2, A, alive, failed = last.x1, last.x2, last.A, np.ones(len(last.x1), bool), {}
+    else:  # levels 1..l-1 are the pyramid ``levels[1:]`` with the same convention, so track_to_level0 ends on level 1
+        track = track_to_level0(list(f1.pyramid.levels[1:]), list(f2.pyramid.levels[1:]), to_finer_level(last.x1),
+                                to_finer_level(last.x2), last.A, last.level - 2, TrackOptions(lsm=options.lsm))
+        alive = track.success
+        x1 = track.x1
+        x2, A = np.where(alive[:, None], track.x2, 0.0), np.where(alive[:, None, None], track.A, np.eye(2))
+        failed = {str(lv + 1): int(np.sum(track.level_failed == lv)) for lv in np.unique(track.level_failed[~alive])}
+    return to_finer_level(x1), to_finer_level(x2), A, alive, failed
+
+
+def _finish(f1: ImageFeatures, f2: ImageFeatures, last_all: _LevelMatches, last_result: TwoViewResult,
+            camera1: Camera, camera2: Camera, options: PairOptions, rng: np.random.Generator,
+            report: dict) -> PairMatches:
+    """The last matched level's matches (all, with their orientation ``last_result``) on level 0: its
+    orientation's inliers are tracked to level 0 and the pair oriented there, unless it is level 0."""
+    t0 = time.perf_counter()
+    if last_all.level == 0:
+        last = last_all
+        x1, x2, cov, ccc, sigma = last.x1, last.x2, last.cov, last.ccc, last.sigma
+        keep = np.ones(len(x1), bool)
+        result = last_result
+        report["final"] = {"candidates": len(x1), "tracked": False}
+    else:
+        last = last_all.subset(last_result.inlier_mask)
+        x1, x2, A, alive, failed = _track(f1, f2, last, options)
+        res = least_squares_match(f1.pyramid[0], f2.pyramid[0], x1[alive], x2[alive], A[alive], options.lsm_level0)
+        failed["0"] = int(np.sum(~res.success))
+        keep = alive.copy()
+        keep[alive] = res.success
+        x1 = x1[keep]
+        x2, cov, ccc, sigma = res.x2[res.success], res.cov[res.success], res.ccc[res.success], res.sigma[res.success]
+        report["final"] = {"candidates": len(x1), "tracked": True, "track_failed_per_level": failed,
+                           "seconds_tracking": round(time.perf_counter() - t0, 4)}
+        t1 = time.perf_counter()
+        result = _orient(x1, x2, camera1, camera2, options, rng)
+        _record_orientation(report["final"], result, t1)
+        if result is None or not result.success:
+            why = "too few tracked matches" if result is None else result.message
+            return PairMatches.failed(report, f"no orientation on level 0: {why}", result)
+    report["final"].update(two_view=result.report())
+    inl = result.inlier_mask
+    level = np.full(int(inl.sum()), last.level, dtype=np.intp)
+    report["matches"] = int(inl.sum())
+    return PairMatches(x1[inl], x2[inl], cov[inl], ccc[inl], sigma[inl], last.i1[keep][inl], last.i2[keep][inl], level,
+                       result, report)

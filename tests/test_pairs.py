@@ -1,0 +1,230 @@
+"""Tests of matching.pairs: pair matching down the pyramid on synthetic views of known geometry."""
+
+from __future__ import annotations
+
+import json
+import logging
+
+import numpy as np
+import pytest
+
+from matching.foerstner import Points
+from matching.pairs import FeatureOptions, ImageFeatures, PairMatches, PairOptions, match_pair, prepare_image
+from matching.pyramid import level_to_level
+from matching.synthetic_images import apply_transform, make_pair, make_texture, pixel_grid, similarity_transform
+from sfm.geometry.camera import Camera
+from sfm.geometry.essential import essential_from_pose, symmetric_epipolar_distance
+from sfm.geometry.rigid import Rigid3, rotation_angle_deg, angle_between_deg
+
+SIZE = 320
+CAMERA = Camera.pinhole(400.0, 400.0, 159.5, 159.5, SIZE, SIZE)
+NOISE = 2.0  # grey levels of 255
+#: Start on level 1 of the 320 x 320 images (about 130 points) so that level 0 is matched guided.
+OPTIONS = PairOptions(start_min_points=100)
+
+
+@pytest.fixture(scope="module")
+def texture():
+    return make_texture((-60.0, -60.0, SIZE + 60.0, SIZE + 60.0), 3)
+
+
+# --------------------------------------------------------------------------- a plane: homography
+
+
+@pytest.fixture(scope="module")
+def plane_pair(texture):
+    """Image 2 = image 1 through a homography (rotation 25 deg, scale 1.05, mild perspective)."""
+    H = similarity_transform((160.0, 160.0), 25.0, 1.05, (3.3, -2.1))
+    H[2, :2] = [1e-4, -5e-5]
+    pair = make_pair(texture, (SIZE, SIZE), H, 4, noise_sigma=NOISE)
+    return prepare_image(pair.image1), prepare_image(pair.image2), H
+
+
+@pytest.fixture(scope="module")
+def plane_matches(plane_pair):
+    f1, f2, _ = plane_pair
+    return match_pair(f1, f2, CAMERA, CAMERA, OPTIONS, np.random.default_rng(0))
+
+
+def test_plane_matches_follow_the_homography(plane_pair, plane_matches):
+    _, _, H = plane_pair
+    m = plane_matches
+    assert 200 <= len(m) <= 1000
+    err = m.x2 - apply_transform(H, m.x1)
+    dist = np.linalg.norm(err, axis=1)
+    assert np.median(dist) < 0.03
+    assert np.quantile(dist, 0.95) < 0.06
+    # the LSM covariances carried to level 0 describe the errors: mean e^T C^-1 e near 2 (chi-square, 2 dof);
+    # a covariance left in the units of a coarser level would be off by a factor of 4 per level
+    nse = np.einsum("ni,nij,nj->n", err, np.linalg.inv(m.cov2), err)
+    assert 1.3 < nse.mean() < 3.5
+    np.testing.assert_allclose(m.sigma, np.sqrt(np.linalg.eigvalsh(m.cov2)[:, 1]), rtol=1e-9)
+    assert (m.ccc >= OPTIONS.lsm_level0.ccc_min).all() and (m.sigma <= OPTIONS.lsm_level0.max_sigma).all()
+
+
+def test_plane_report_goes_down_the_pyramid(plane_matches):
+    report = plane_matches.report
+    levels = [d["level"] for d in report["levels"]]
+    assert report["start_level"] == 1 and levels == [1, 0]
+    assert [d["guided"] for d in report["levels"]] == [False, True]
+    guided = report["levels"][1]
+    assert guided["band_px"] >= OPTIONS.band_px and guided["window_px"] >= OPTIONS.window_px
+    assert report["last_level"] == 0 and report["matches"] == len(plane_matches)
+    assert plane_matches.two_view.decision == "planar"  # GRIC sees the plane
+    json.dumps(report)  # JSON-ready
+
+
+def test_indices_point_at_the_foerstner_points(plane_pair, plane_matches):
+    f1, f2, _ = plane_pair
+    m = plane_matches
+    for lv in np.unique(m.level):
+        sel = m.level == lv
+        np.testing.assert_allclose(level_to_level(f1.points[lv].xy[m.index1[sel]], lv, 0), m.x1[sel], atol=1e-9)
+        # the LSM position in image 2 stays near the Förstner point it started from
+        near = np.linalg.norm(level_to_level(f2.points[lv].xy[m.index2[sel]], lv, 0) - m.x2[sel], axis=1)
+        assert np.median(near) < 0.5
+    assert len(np.unique(m.index1)) == len(m) and len(np.unique(m.index2)) == len(m)
+
+
+def test_tracking_from_a_coarser_level(plane_pair):
+    """With ``finest_level=1`` the level-1 matches are tracked to level 0 by LSM."""
+    f1, f2, H = plane_pair
+    m = match_pair(f1, f2, CAMERA, CAMERA, PairOptions(start_min_points=30, finest_level=1), np.random.default_rng(0))
+    assert m.report["final"]["tracked"] and m.report["last_level"] == 1
+    assert 80 <= len(m) <= 400 and (m.level == 1).all()
+    dist = np.linalg.norm(m.x2 - apply_transform(H, m.x1), axis=1)
+    assert np.median(dist) < 0.03 and np.quantile(dist, 0.95) < 0.1
+    np.testing.assert_allclose(level_to_level(f1.points[1].xy[m.index1], 1, 0), m.x1, atol=1e-9)
+
+
+def test_a_failed_start_level_hands_over_to_the_next_finer(plane_pair):
+    """Image 2's level-2 points replaced by random ones: level 2 gives no orientation, level 1 does."""
+    f1, f2, H = plane_pair
+    rng = np.random.default_rng(7)
+    top = f2.points[2]
+    h, w = f2.pyramid[2].shape
+    n = len(top)
+    junk = Points(rng.uniform(8, [w - 8, h - 8], (n, 2)), 2, top.cov, rng.uniform(-np.pi, np.pi, n), top.w, top.q)
+    f2_junk = ImageFeatures(f2.pyramid, (*f2.points[:2], junk))
+    m = match_pair(f1, f2_junk, CAMERA, CAMERA, PairOptions(start_min_points=20), np.random.default_rng(0))
+    first = m.report["levels"][0]
+    assert first["level"] == 2 and not first["guided"] and first.get("inliers", 0) < PairOptions().min_matches
+    assert m.report["start_level"] == 1 and [d["level"] for d in m.report["levels"][1:]] == [1, 0]
+    assert len(m) >= 200
+    assert np.median(np.linalg.norm(m.x2 - apply_transform(H, m.x1), axis=1)) < 0.03
+    with_one_attempt = match_pair(f1, f2_junk, CAMERA, CAMERA, PairOptions(start_min_points=20, start_attempts=1))
+    assert len(with_one_attempt) == 0 and "start level 2" in with_one_attempt.report["reason"]
+
+
+# --------------------------------------------------------------------------- a fold of two planes: known E
+
+
+def _plane_homography(pose: Rigid3, normal: np.ndarray, distance: float) -> np.ndarray:
+    """Pixels of image 1 -> image 2 for the plane ``normal . X = distance`` of camera 1's frame."""
+    K = CAMERA.K
+    return K @ (pose.rotation + np.outer(pose.translation, normal) / distance) @ np.linalg.inv(K)
+
+
+@pytest.fixture(scope="module")
+def fold_pair(texture):
+    """Two planes meeting in a fold that projects to the column x = 159.5 of image 1, seen by a camera
+    moved sideways and turned a little: image 2 is piecewise a homography of image 1."""
+    pose = Rigid3.from_axis_angle(np.radians([1.0, -3.0, 2.0]), [-0.6, 0.05, 0.1])
+    h_left = _plane_homography(pose, np.array([0.0, 0.0, 1.0]), 5.0)  # z = 5
+    h_right = _plane_homography(pose, np.array([-0.8, 0.0, 1.0]), 5.0)  # z = 5 + 0.8 X, receding
+    rng = np.random.default_rng(5)
+    grid = pixel_grid((SIZE, SIZE))
+    image1 = texture.sample(grid).reshape(SIZE, SIZE)
+    left = apply_transform(np.linalg.inv(h_left), grid)
+    right = apply_transform(np.linalg.inv(h_right), grid)
+    source = np.where((left[:, 0] < CAMERA.principal_point[0])[:, None], left, right)
+    image2 = texture.sample(source).reshape(SIZE, SIZE)
+    sigma = NOISE / 255.0
+    image1 = image1 + rng.normal(0.0, sigma, image1.shape)
+    image2 = image2 + rng.normal(0.0, sigma, image2.shape)
+    return prepare_image(image1), prepare_image(image2), pose
+
+
+def test_fold_matches_satisfy_the_true_epipolar_geometry(fold_pair):
+    f1, f2, pose = fold_pair
+    m = match_pair(f1, f2, CAMERA, CAMERA, OPTIONS, np.random.default_rng(1))
+    assert 200 <= len(m) <= 1000
+    on_left = m.x1[:, 0] < CAMERA.principal_point[0]
+    assert on_left.sum() >= 80 and (~on_left).sum() >= 80  # both planes contribute
+    n1, n2 = CAMERA.cam_from_img(m.x1), CAMERA.cam_from_img(m.x2)
+    d = symmetric_epipolar_distance(essential_from_pose(pose), n1, n2, CAMERA.focal, CAMERA.focal)
+    assert np.median(d) < 0.02 and np.quantile(d, 0.95) < 0.05
+    tv = m.two_view
+    assert tv.decision == "essential"
+    assert rotation_angle_deg(tv.cam2_from_cam1.rotation, pose.rotation) < 0.1
+    assert angle_between_deg(tv.cam2_from_cam1.translation, pose.translation) < 1.0
+
+
+# --------------------------------------------------------------------------- failures, determinism, options
+
+
+def test_blank_pair_gives_no_matches_and_a_logged_reason(caplog):
+    blank = np.full((SIZE, SIZE), 0.4)
+    f = prepare_image(blank)
+    assert all(len(p) == 0 for p in f.points)
+    with caplog.at_level(logging.INFO, logger="sfm"):
+        m = match_pair(f, f, CAMERA, CAMERA, OPTIONS, np.random.default_rng(0))
+    assert isinstance(m, PairMatches) and len(m) == 0 and not m.success
+    assert m.x1.shape == (0, 2) and m.cov2.shape == (0, 2, 2) and m.index1.shape == (0,)
+    assert "Förstner points" in m.report["reason"]
+    assert any("no matches" in r.getMessage() and "Förstner points" in r.getMessage() for r in caplog.records)
+
+
+def test_unrelated_images_give_no_matches(texture):
+    other = make_texture((-60.0, -60.0, SIZE + 60.0, SIZE + 60.0), 11)
+    grid = pixel_grid((SIZE, SIZE))
+    f1 = prepare_image(texture.sample(grid).reshape(SIZE, SIZE))
+    f2 = prepare_image(other.sample(grid).reshape(SIZE, SIZE))
+    m = match_pair(f1, f2, CAMERA, CAMERA, OPTIONS, np.random.default_rng(0))
+    assert len(m) == 0 and "orientation" in m.report["reason"]
+
+
+def test_same_seed_same_result(plane_pair, plane_matches):
+    f1, f2, _ = plane_pair
+    again = match_pair(f1, f2, CAMERA, CAMERA, OPTIONS, np.random.default_rng(0))
+    for name in ("x1", "x2", "cov2", "ccc", "sigma", "index1", "index2", "level"):
+        np.testing.assert_array_equal(getattr(again, name), getattr(plane_matches, name))
+    f1b = prepare_image(f1.pyramid[0])
+    for a, b in zip(f1b.points, f1.points):
+        np.testing.assert_array_equal(a.xy, b.xy)
+
+
+def test_descriptors_are_cached(plane_pair):
+    f1, _, _ = plane_pair
+    d, v = f1.descriptors(0, 15)
+    assert f1.descriptors(0, 15)[0] is d
+    assert d.shape == (len(f1.points[0]), 225) and v.dtype == bool
+    np.testing.assert_allclose(np.linalg.norm(d[v], axis=1), 1.0, rtol=1e-12)
+    with pytest.raises(ValueError, match="level"):
+        f1.descriptors(len(f1.pyramid), 15)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "field"),
+    [({"band_px": 0.0}, "band_px"), ({"patch_size": 14}, "patch_size"), ({"min_ccc": 1.5}, "min_ccc"),
+     ({"start_min_points": 2}, "start_min_points"), ({"finest_level": -1}, "finest_level"),
+     ({"window_neighbors": -1}, "window_neighbors"), ({"guide_max_points": 0}, "guide_max_points"),
+     ({"lsm": "fast"}, "lsm"), ({"two_view": None}, "two_view"), ({"half_turn": 1}, "half_turn")],
+)
+def test_pair_options_are_validated(kwargs, field):
+    with pytest.raises(ValueError, match=field):
+        PairOptions(**kwargs)
+
+
+def test_arguments_are_validated(plane_pair):
+    f1, f2, _ = plane_pair
+    with pytest.raises(ValueError, match="top_size"):
+        FeatureOptions(top_size=-1.0)
+    with pytest.raises(ValueError, match="camera2"):
+        match_pair(f1, f2, CAMERA, CAMERA.scaled(0.5), OPTIONS)
+    with pytest.raises(ValueError, match="features1"):
+        match_pair(f1.pyramid, f2, CAMERA, CAMERA, OPTIONS)
+    with pytest.raises(ValueError, match="points"):
+        ImageFeatures(f1.pyramid, f1.points[:-1])
+    with pytest.raises(ValueError, match="gray"):
+        prepare_image(np.zeros((4, 4, 3)))
