@@ -4,6 +4,9 @@ Subcommands
 -----------
 ``sfm two-view MATCHES --camera CAMERAS_TXT [--camera2 CAMERAS_TXT] [--max-error PX] [--seed S]``
     Relative orientation of a calibrated pair from correspondences; prints a JSON report.
+``sfm reconstruct IMAGES_DIR -o OUT_DIR [--camera CAMERAS_TXT] [--workers N] [--seed S]``
+    The whole engine (:mod:`sfm.reconstruct`): ``OUT_DIR/sparse/0..``, ``points.ply``,
+    ``report.json``, ``reconstruct.log``.
 ``sfm evaluate MODEL_DIR GT_DIR [--per-image]``
     Registered images, camera-centre and rotation errors after a robust similarity alignment,
     mean reprojection error: one JSON line.
@@ -125,6 +128,43 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_reconstruct(args: argparse.Namespace) -> int:
+    from sfm.inputs import InputError as ReconstructInputError
+    from sfm.reconstruct import ReconstructOptions, reconstruct
+
+    try:
+        options = ReconstructOptions(workers=args.workers, seed=args.seed, progress=not args.quiet)
+    except ValueError as exc:
+        raise InputError(f"option {exc}") from None
+    out = args.out
+    handler = None
+    try:
+        from sfm.inputs import prepare_output_folder
+
+        prepare_output_folder(out)
+        log_tmp = out / ".reconstruct.log.tmp"
+        handler = logging.FileHandler(log_tmp, mode="w", encoding="utf-8")
+        handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+        handler.setLevel(logging.DEBUG)
+        log.addHandler(handler)
+        log.setLevel(logging.DEBUG)
+        result = reconstruct(args.images, out, args.camera, options)
+    except ReconstructInputError as exc:
+        raise InputError(str(exc)) from None
+    finally:
+        if handler is not None:
+            log.removeHandler(handler)
+            handler.close()
+            if (out / ".reconstruct.log.tmp").exists():
+                (out / ".reconstruct.log.tmp").replace(out / "reconstruct.log")
+    models = result.report["stages"]["final_adjustment"]["models"]
+    summary = {"out": str(out), "models": [len(m["images"]) for m in models],
+               "images": len(result.image_names), "not_oriented": result.report["not_oriented"],
+               "sigma0": [m["sigma0"] for m in models], "seconds": result.report["seconds"]}
+    print(json.dumps(summary))
+    return 0 if models else 1
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="sfm", description="Photogrammetric structure from motion after H. Mayer.")
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
@@ -136,6 +176,14 @@ def build_parser() -> argparse.ArgumentParser:
     tv.add_argument("--max-error", type=float, default=1.0, help="inlier threshold, pixels (default 1)")
     tv.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     tv.set_defaults(func=cmd_two_view)
+    rc = sub.add_parser("reconstruct", help="orient an ordered folder of photographs (COLMAP model, PLY, report)")
+    rc.add_argument("images", type=Path, help="folder of images, ordered by file name")
+    rc.add_argument("-o", "--out", type=Path, required=True, help="output folder")
+    rc.add_argument("--camera", type=Path, help="COLMAP cameras.txt with the known intrinsics (held fixed)")
+    rc.add_argument("--workers", type=int, default=1, help="processes for independent work (default 1)")
+    rc.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    rc.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
+    rc.set_defaults(func=cmd_reconstruct)
     ev = sub.add_parser("evaluate", help="camera errors of a COLMAP model against a reference model (JSON line)")
     ev.add_argument("model", type=Path, help="COLMAP model folder (binary or text)")
     ev.add_argument("gt", type=Path, help="reference COLMAP model folder; images are matched by file name")
@@ -146,12 +194,18 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    console = logging.StreamHandler(sys.stderr)
+    console.setLevel(logging.DEBUG if args.verbose else logging.INFO)
+    console.setFormatter(logging.Formatter("%(levelname)s %(name)s: %(message)s"))
+    log.addHandler(console)
+    log.setLevel(logging.DEBUG)
     try:
         return args.func(args)
     except InputError as exc:
         print(f"sfm: error: {exc}", file=sys.stderr)
         return 2
+    finally:
+        log.removeHandler(console)
 
 
 if __name__ == "__main__":

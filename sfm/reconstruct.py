@@ -1,0 +1,312 @@
+"""``sfm reconstruct``: from a folder of ordered photographs to oriented cameras and points.
+
+The stages, each timed and recorded in the report:
+
+1. **Inputs** (:mod:`sfm.inputs`): the images sorted by file name, the output folder checked
+   for writing, the intrinsics from ``--camera`` (one COLMAP camera shared by all images, held
+   fixed) or per image from EXIF (shared by images of equal size and focal length, refined).
+2. **Features**: per image its pyramid and the Förstner points of every level
+   (:func:`matching.pairs.prepare_image`).
+3. **Pairs** ``(i, i + 1)`` and ``(i, i + 2)``: matched down the pyramid and oriented on every
+   level, tracked to full resolution with LSM (:func:`matching.pairs.match_pair`).
+4. **Orientation** (:func:`sfm.orientation.orient_sequence`): calibrated triplets, hierarchical
+   linking over two common images, a robust bundle adjustment after each link; a link that fails
+   leaves separate models.
+5. **Final bundle adjustment** of every model, robust with outlier removal and a last round of
+   least squares, intrinsics refined unless they were given, with sigma_0 and the covariances
+   of poses and points.
+6. **Outputs** (:mod:`sfm.outputs`): ``sparse/0``, ``sparse/1``, ... (COLMAP binary, largest
+   model first), ``points.ply`` (the points of all models, coloured), ``report.json`` and
+   ``reconstruct.log``; each file appears complete or not at all.
+
+Work that is independent (features, pairs, triplets, links) goes through one
+``concurrent.futures`` executor (``--workers N`` processes; a Dask ``distributed`` client's
+executor can be passed in); every random choice is seeded from ``seed`` and the images concerned,
+so the result is the same for any number of workers.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from concurrent.futures import Executor, ProcessPoolExecutor
+from dataclasses import dataclass, field
+from functools import partial
+from pathlib import Path
+from typing import Callable, Iterable, Sequence
+
+import numpy as np
+from tqdm import tqdm
+
+from matching.image_io import Image, ImageError, load_image
+from matching.pairs import FeatureOptions, PairMatches, PairOptions, match_pair, prepare_image
+from sfm.bundle import BundleOptions, BundleProblem, bundle_adjust
+from sfm.geometry.camera import Camera
+from sfm.inputs import InputError, check_camera_fits, initial_camera, list_images, prepare_output_folder, read_known_cameras
+from sfm.io_utils import atomic_path
+from sfm.orientation import Block, SequenceOptions, from_pair_matches, orient_sequence
+from sfm.outputs import point_colors, write_colmap_model, write_ply, write_report
+from sfm.validation import at_least
+
+log = logging.getLogger("sfm")
+
+
+@dataclass(frozen=True)
+class ReconstructOptions:
+    """Options of :func:`reconstruct`.
+
+    Attributes
+    ----------
+    workers : processes for the independent work (1: serially)
+    seed : base seed of every random choice
+    neighbours : each image is matched with the next this many images (Mayer's triplets need 2)
+    features, pairs, sequence : options of the stages (:mod:`matching.pairs`, :mod:`sfm.orientation`)
+    final_loss, final_loss_scale : robust loss of the final bundle adjustment (scale in units of
+        the observations' standard deviations)
+    final_outlier_threshold : observations beyond this many robust standard deviations are removed
+    covariances : compute the covariances of poses and points in the final adjustment
+    progress : show progress bars (on stderr)
+    """
+
+    workers: int = 1
+    seed: int = 0
+    neighbours: int = 2
+    features: FeatureOptions = field(default_factory=FeatureOptions)
+    pairs: PairOptions = field(default_factory=PairOptions)
+    sequence: SequenceOptions = field(default_factory=SequenceOptions)
+    final_loss: str = "cauchy"
+    final_loss_scale: float = 2.0
+    final_outlier_threshold: float = 4.0
+    covariances: bool = True
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        at_least("workers", self.workers, 1)
+        at_least("neighbours", self.neighbours, 1)
+        at_least("final_outlier_threshold", self.final_outlier_threshold, 0.0)
+        BundleOptions(loss=self.final_loss, loss_scale=self.final_loss_scale)
+
+
+@dataclass(frozen=True, eq=False)
+class ReconstructResult:
+    """What :func:`reconstruct` wrote and found: models (largest first), the report, the files."""
+
+    models: list[Block]
+    image_names: list[str]
+    report: dict
+    files: dict
+
+
+class _Stage:
+    """Times a stage into the report and logs its start and end."""
+
+    def __init__(self, report: dict, name: str) -> None:
+        self.report, self.name = report, name
+
+    def __enter__(self) -> dict:
+        self.t0 = time.perf_counter()
+        log.info("%s ...", self.name)
+        self.entry = self.report["stages"].setdefault(self.name, {})
+        return self.entry
+
+    def __exit__(self, *exc) -> None:
+        self.entry["seconds"] = round(time.perf_counter() - self.t0, 3)
+        log.info("%s done in %.1f s", self.name, self.entry["seconds"])
+
+
+def _map(executor: Executor | None, fn: Callable, items: Sequence, desc: str, progress: bool) -> list:
+    """``[fn(x) for x in items]`` through the executor, in order, with a progress bar."""
+    bar = tqdm(total=len(items), desc=desc, disable=not progress, leave=False)
+    try:
+        if executor is None:
+            out = []
+            for item in items:
+                out.append(fn(item))
+                bar.update()
+            return out
+        futures = [executor.submit(fn, item) for item in items]
+        out = []
+        for fut in futures:
+            out.append(fut.result())
+            bar.update()
+        return out
+    finally:
+        bar.close()
+
+
+def _match_task(task: tuple) -> PairMatches:
+    f1, f2, cam1, cam2, pair_options, seed = task
+    return match_pair(f1, f2, cam1, cam2, pair_options, np.random.default_rng(list(seed)))
+
+
+def _load(paths: Iterable[Path]) -> tuple[list[Image], list[Path], dict]:
+    images, used, unreadable = [], [], {}
+    for path in paths:
+        try:
+            images.append(load_image(path))
+            used.append(path)
+        except ImageError as exc:
+            unreadable[path.name] = str(exc)
+            log.warning("%s", exc)
+    return images, used, unreadable
+
+
+def _cameras(images: Sequence[Image], paths: Sequence[Path], camera_file: Path | None) -> tuple[list[Camera], dict]:
+    """One camera per image (shared objects where they are one camera) and how they were chosen."""
+    if camera_file is not None:
+        known = read_known_cameras(camera_file)
+        cam = known[min(known)]
+        for image, path in zip(images, paths):
+            check_camera_fits(cam, path, image.gray.shape[1], image.gray.shape[0], camera_file)
+        return [cam] * len(images), {"source": str(camera_file), "camera": cam.model, "refined": False}
+    shared: dict[tuple, Camera] = {}
+    cams, sources = [], {}
+    for image, path in zip(images, paths):
+        h, w = image.gray.shape
+        cam, source = initial_camera(path, w, h)
+        key = (w, h, round(float(cam.params[0]), 3))
+        cams.append(shared.setdefault(key, Camera(cam.model, w, h, cam.params, len(shared) + 1)))
+        sources[path.name] = source
+    return cams, {"source": "EXIF or default", "per_image": sources, "cameras": len(shared), "refined": True}
+
+
+def _problem(block: Block) -> tuple[BundleProblem, list[Camera]]:
+    unique: dict[Camera, int] = {}
+    image_camera = np.array([unique.setdefault(c, len(unique)) for c in block.cameras], np.int64)
+    cov = block.obs_cov
+    if cov is not None and not np.isfinite(cov).all():
+        cov = None
+    problem = BundleProblem(cameras=tuple(unique), image_camera=image_camera, poses=block.poses, points=block.points,
+                            image_index=block.obs_view, point_index=block.obs_point, pixels=block.obs_pixel,
+                            covariances=cov)
+    return problem, list(unique)
+
+
+def final_adjustment(block: Block, refine_intrinsics: bool, options: ReconstructOptions) -> tuple[BundleProblem, dict]:
+    """The final robust bundle adjustment of a model: the adjusted problem and its report."""
+    problem, _ = _problem(block)
+    ba = BundleOptions(loss=options.final_loss, loss_scale=options.final_loss_scale,
+                       outlier_threshold=options.final_outlier_threshold, refine_focal=refine_intrinsics,
+                       refine_distortion=refine_intrinsics, compute_covariance=options.covariances)
+    result = bundle_adjust(problem, ba)
+    kept = result.inlier & result.point_valid[problem.point_index]
+    residual = np.linalg.norm(result.problem.reprojection_residuals(), axis=1)
+    per_image = {}
+    for v in range(problem.n_images):
+        sel = kept & (problem.image_index == v)
+        entry = {"observations": int(sel.sum())}
+        if sel.any():
+            entry["rms_px"] = float(np.sqrt(np.mean(residual[sel] ** 2)))
+        per_image[int(block.images[v])] = entry
+    report = {"success": bool(result.success), "message": result.message, "sigma0": result.sigma0,
+              "rms_px": result.rms_px, "iterations": result.iterations, "rounds": result.rounds,
+              "outliers_removed": int(result.num_outliers), "gauge": result.gauge.description,
+              "initial_cost": result.initial_cost, "final_cost": result.final_cost, "per_image": per_image}
+    adjusted = result.problem
+    keep_obs = np.flatnonzero(kept)
+    pts = np.unique(adjusted.point_index[keep_obs])
+    remap = -np.ones(adjusted.n_points, np.int64)
+    remap[pts] = np.arange(len(pts))
+    final = BundleProblem(cameras=adjusted.cameras, image_camera=adjusted.image_camera, poses=adjusted.poses,
+                          points=adjusted.points[pts], image_index=adjusted.image_index[keep_obs],
+                          point_index=remap[adjusted.point_index[keep_obs]], pixels=adjusted.pixels[keep_obs])
+    if result.covariance is not None:
+        cov = result.covariance
+        pose_std = np.sqrt(np.clip(np.diagonal(cov.poses, axis1=1, axis2=2), 0, None))
+        for v, entry in per_image.items():
+            k = int(np.flatnonzero(block.images == v)[0])
+            entry["pose_std"] = {"rotation_deg": np.degrees(pose_std[k, :3]).tolist(), "translation": pose_std[k, 3:].tolist()}
+        pstd = np.sqrt(np.clip(np.trace(cov.points[pts], axis1=1, axis2=2), 0, None))
+        report["point_std_median"] = float(np.median(pstd)) if len(pstd) else None
+    return final, report
+
+
+def reconstruct(images_dir: str | Path, out_dir: str | Path, camera_file: str | Path | None = None,
+                options: ReconstructOptions | None = None, executor: Executor | None = None) -> ReconstructResult:
+    """Reconstruct the images of ``images_dir`` into ``out_dir`` (see the module docstring).
+
+    Raises :class:`sfm.inputs.InputError` for bad input (before anything is written);
+    images that cannot be read or oriented are listed in the report with the reason.
+    """
+    options = ReconstructOptions() if options is None else options
+    t_start = time.perf_counter()
+    listing = list_images(images_dir)
+    out = prepare_output_folder(out_dir)
+    camera_path = Path(camera_file) if camera_file is not None else None
+    if camera_path is not None:
+        read_known_cameras(camera_path)  # fail early on a bad file
+    report: dict = {"images_dir": str(listing.folder), "out_dir": str(out), "seed": options.seed,
+                    "workers": options.workers, "stages": {},
+                    "skipped_files": [p.name for p in listing.skipped]}
+    own_pool = executor is None and options.workers > 1
+    pool = ProcessPoolExecutor(options.workers) if own_pool else executor
+    try:
+        with _Stage(report, "load") as st:
+            images, paths, unreadable = _load(listing.images)
+            st.update(images=len(images), unreadable=unreadable)
+        if len(images) < 2:
+            raise InputError(f"{listing.folder}: {len(images)} readable image(s); at least 2 are needed"
+                             + (f" ({'; '.join(unreadable.values())})" if unreadable else ""))
+        names = [p.name for p in paths]
+        cameras, cam_report = _cameras(images, paths, camera_path)
+        report["intrinsics"] = cam_report
+        with _Stage(report, "features") as st:
+            features = _map(pool, partial(prepare_image, options=options.features), images, "features", options.progress)
+            st["points_per_level"] = {n: [len(p) for p in f.points] for n, f in zip(names, features)}
+        pairs = [(i, j) for i in range(len(images)) for j in range(i + 1, min(i + options.neighbours, len(images) - 1) + 1)]
+
+        with _Stage(report, "pairs") as st:
+            tasks = [(features[i], features[j], cameras[i], cameras[j], options.pairs, (options.seed, i, j)) for i, j in pairs]
+            results = _map(pool, _match_task, tasks, "pairs", options.progress)
+            matches: dict[tuple[int, int], PairMatches] = dict(zip(pairs, results))
+            st["pairs"] = {f"{names[i]}|{names[j]}": {"matches": len(m), "decision": m.two_view.decision if m.two_view else None,
+                                                      "gric": m.two_view.gric if m.two_view else None,
+                                                      **({"reason": m.report["reason"]} if "reason" in m.report else {})}
+                           for (i, j), m in matches.items()}
+        with _Stage(report, "orientation") as st:
+            sequence = orient_sequence(from_pair_matches(matches, cameras), options.sequence, pool)
+            st.update(sequence.report)
+        with _Stage(report, "final_adjustment") as st:
+            finals = []
+            for block in sorted(sequence.blocks, key=lambda b: -b.n_images):
+                problem, rep = final_adjustment(block, cam_report["refined"], options)
+                colors = point_colors(problem, [images[int(v)].color for v in block.images])
+                finals.append((block, problem, colors, rep))
+            st["models"] = [{"images": [names[int(v)] for v in b.images], **r} for b, _, _, r in finals]
+        oriented = {int(v) for b, _, _, _ in finals for v in b.images}
+        report["not_oriented"] = {names[v]: _why_not(v, sequence.report, matches, names) for v in range(len(names))
+                                  if v not in oriented}
+        report["unreadable"] = unreadable
+        with _Stage(report, "outputs") as st:
+            files = _write_outputs(out, finals, names, report)
+            st["files"] = files
+        report["seconds"] = round(time.perf_counter() - t_start, 3)
+        write_report(out / "report.json", report)
+        files["report"] = str(out / "report.json")
+        return ReconstructResult([b for b, _, _, _ in finals], names, report, files)
+    finally:
+        if own_pool:
+            pool.shutdown()
+
+
+def _why_not(v: int, seq_report: dict, matches: dict, names: list[str]) -> str:
+    """A reason an image is in no model, from the pair and triplet records."""
+    reasons = [f"triplet {[names[i] for i in m['images']]}: {m['reason']}" for m in seq_report.get("models", [])
+               if v in m["images"] and not m["success"] and m.get("reason")]
+    reasons += [f"pair {names[i]}|{names[j]}: {pm.report['reason']}" for (i, j), pm in matches.items()
+                if v in (i, j) and "reason" in pm.report]
+    return "; ".join(reasons) or "not linked to any model"
+
+
+def _write_outputs(out: Path, finals: list, names: list[str], report: dict) -> dict:
+    files: dict = {"models": []}
+    with atomic_path(out / "sparse", directory=True) as sparse:
+        for k, (block, problem, colors, _) in enumerate(finals):
+            write_colmap_model(sparse / str(k), problem, [names[int(v)] for v in block.images], colors)
+            files["models"].append(str(out / "sparse" / str(k)))
+    if finals:
+        pts = np.vstack([p.points for _, p, _, _ in finals])
+        cols = np.vstack([c for _, _, c, _ in finals])
+        write_ply(out / "points.ply", pts, cols)
+        files["ply"] = str(out / "points.ply")
+    return files

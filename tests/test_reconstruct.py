@@ -1,0 +1,108 @@
+"""The whole engine on the bundled sample, and its handling of bad input."""
+
+import json
+import shutil
+
+import numpy as np
+import pycolmap
+import pytest
+
+from datasets import FOUNTAIN_SAMPLE
+from sfm.cli import main
+from sfm.evaluation import evaluate_reconstruction, poses_of
+
+CAMERA = FOUNTAIN_SAMPLE / "cameras.txt"
+GT = pycolmap.Reconstruction(str(FOUNTAIN_SAMPLE / "gt"))
+
+
+def _images(tmp_path, names):
+    folder = tmp_path / "images"
+    folder.mkdir()
+    for n in names:
+        shutil.copy(FOUNTAIN_SAMPLE / "images" / n, folder / n)
+    return folder
+
+
+@pytest.fixture(scope="module")
+def four_image_run(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("run")
+    images = _images(tmp, ["0002.jpg", "0003.jpg", "0004.jpg", "0005.jpg"])
+    assert main(["reconstruct", str(images), "-o", str(tmp / "out"), "--camera", str(CAMERA), "-q"]) == 0
+    return tmp / "out"
+
+
+def test_sample_is_reconstructed_accurately(four_image_run):
+    out = four_image_run
+    assert {"sparse", "points.ply", "report.json", "reconstruct.log"} <= {p.name for p in out.iterdir()}
+    assert not [p for p in out.rglob(".*tmp*")]
+    rec = pycolmap.Reconstruction(str(out / "sparse" / "0"))
+    res = evaluate_reconstruction(rec, GT)
+    assert res["registered"] == 4 and res["points3D"] > 300
+    # metres: the sample is 1024 px wide, the scene about 10 m deep
+    assert 1e-5 < res["pos_err_median"] < 0.02
+    assert 1e-4 < res["rot_err_median_deg"] < 0.2
+    assert 0.005 < res["mean_reproj_px"] < 0.3
+    report = json.loads((out / "report.json").read_text())
+    model = report["stages"]["final_adjustment"]["models"][0]
+    assert 0.01 < model["sigma0"] < 1.0 and report["not_oriented"] == {}
+    assert set(report["stages"]) >= {"load", "features", "pairs", "orientation", "final_adjustment", "outputs"}
+
+
+def test_same_seed_same_model_for_any_workers(tmp_path):
+    images = _images(tmp_path, ["0003.jpg", "0004.jpg", "0005.jpg"])
+    poses = []
+    for workers in ("1", "2"):
+        out = tmp_path / f"out{workers}"
+        assert main(["reconstruct", str(images), "-o", str(out), "--camera", str(CAMERA), "--workers", workers,
+                     "--seed", "3", "-q"]) == 0
+        poses.append(poses_of(pycolmap.Reconstruction(str(out / "sparse" / "0"))))
+    assert poses[0].keys() == poses[1].keys()
+    for k in poses[0]:
+        assert np.array_equal(poses[0][k].rotation, poses[1][k].rotation)
+        assert np.array_equal(poses[0][k].translation, poses[1][k].translation)
+
+
+def _run(capsys, *args):
+    code = main(["reconstruct", *map(str, args), "-q"])
+    captured = capsys.readouterr()
+    assert "Traceback" not in captured.err
+    return code, captured.err
+
+
+def test_bad_input_gives_a_message_and_no_output(tmp_path, capsys):
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    code, err = _run(capsys, empty, "-o", tmp_path / "o1")
+    assert code == 2 and "empty" in err and "no images" in err
+    text = tmp_path / "text"
+    text.mkdir()
+    (text / "a.txt").write_text("x")
+    code, err = _run(capsys, text, "-o", tmp_path / "o2")
+    assert code == 2 and "none with an image ending" in err
+    single = _images(tmp_path / "s", ["0002.jpg"]) if (tmp_path / "s").mkdir() is None else None
+    code, err = _run(capsys, single, "-o", tmp_path / "o3", "--camera", CAMERA)
+    assert code == 2 and "at least 2" in err
+    broken = tmp_path / "broken"
+    broken.mkdir()
+    (broken / "a.jpg").write_bytes(b"\xff\xd8\xff\xe0garbage")
+    (broken / "b.jpg").write_bytes(b"")
+    code, err = _run(capsys, broken, "-o", tmp_path / "o4")
+    assert code == 2 and "a.jpg" in err and "b.jpg" in err
+    for out in ("o1", "o2", "o3", "o4"):
+        leftovers = [p.name for p in (tmp_path / out).iterdir()] if (tmp_path / out).exists() else []
+        assert set(leftovers) <= {"reconstruct.log"}
+
+
+def test_camera_file_that_does_not_fit(tmp_path, capsys):
+    images = _images(tmp_path, ["0002.jpg", "0003.jpg"])
+    cams = tmp_path / "cameras.txt"
+    cams.write_text("1 PINHOLE 640 480 500 500 320 240\n")
+    code, err = _run(capsys, images, "-o", tmp_path / "out", "--camera", cams)
+    assert code == 2 and "cameras.txt" in err and "640x480" in err and "1024x683" in err
+    bad = tmp_path / "bad.txt"
+    bad.write_text("1 PINHOLE 640 480 500\n")
+    code, err = _run(capsys, images, "-o", tmp_path / "out", "--camera", bad)
+    assert code == 2 and "bad.txt:1" in err
+    (tmp_path / "file").write_text("x")
+    code, err = _run(capsys, images, "-o", tmp_path / "file" / "out", "--camera", CAMERA)
+    assert code == 2 and "output folder" in err
