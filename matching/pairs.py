@@ -249,7 +249,7 @@ class PairOptions:
     window_px: float = 6.0
     window_spread: float = 2.0
     guide_max_points: int | None = 1000
-    min_matches: int = 30
+    min_matches: int = 20
     lsm: LsmOptions = field(default_factory=lambda: LsmOptions(tolerance=0.01, max_iterations=15))
     lsm_level0: LsmOptions = field(
         default_factory=lambda: LsmOptions(patch_size=25, tolerance=0.01, max_iterations=20))
@@ -462,6 +462,15 @@ def _start_matches(f1: ImageFeatures, f2: ImageFeatures, level: int,
     return matches, info
 
 
+def _why_not_oriented(result: TwoViewResult | None, n_matches: int, options: PairOptions) -> str:
+    """Why a level's orientation is not used (``result`` from :func:`_orient` on ``n_matches``)."""
+    if result is None:
+        return f"{n_matches} LSM matches, fewer than min_matches = {options.min_matches}"
+    if not result.success:
+        return result.message
+    return f"{result.num_inliers} inliers, fewer than min_matches = {options.min_matches}"
+
+
 def _record_orientation(info: dict, result: TwoViewResult | None, t0: float) -> None:
     info["seconds_orientation"] = round(time.perf_counter() - t0, 4)
     if result is None:
@@ -492,7 +501,7 @@ def _start_attempt(f1: ImageFeatures, f2: ImageFeatures, level: int, camera1: Ca
     result = _orient(matches.x1, matches.x2, camera1, camera2, options, rng)
     _record_orientation(info, result, t0)
     if result is None or not result.success or result.num_inliers < options.min_matches:
-        why = "too few LSM matches" if result is None else result.message or f"{result.num_inliers} inliers"
+        why = _why_not_oriented(result, len(matches.x1), options)
         log.info("match_pair: no orientation on the start level %d (%s)", level, why)
         return matches, result, f"no orientation on the start level {level}: {why}"
     return matches, result, ""
@@ -566,9 +575,9 @@ def match_pair(features1: ImageFeatures, features2: ImageFeatures, camera1: Came
         _record_orientation(info, result, t0)
         info["seconds"] = round(time.perf_counter() - t_level, 4)
         if result is None or not result.success or result.num_inliers < opt.min_matches:
-            info["stopped"] = True
+            info["stopped"] = _why_not_oriented(result, len(matches.x1), opt)
             log.info("match_pair: descent stopped on level %d (%s); level %d is the last matched", level,
-                     info["decision"] if result is None else result.message, last.level)
+                     info["stopped"], last.level)
             break
         last_all, last_result = matches, result
         last = matches.subset(result.inlier_mask)
@@ -625,7 +634,7 @@ def _finish(f1: ImageFeatures, f2: ImageFeatures, last_all: _LevelMatches, last_
         result = _orient(x1, x2, camera1, camera2, options, rng)
         _record_orientation(report["final"], result, t1)
         if result is None or not result.success:
-            why = "too few tracked matches" if result is None else result.message
+            why = _why_not_oriented(result, len(x1), options)
             return PairMatches.failed(report, f"no orientation on level 0: {why}", result)
     report["final"].update(two_view=result.report())
     inl = result.inlier_mask

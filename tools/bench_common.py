@@ -234,8 +234,14 @@ def extract_sift(image: np.ndarray, params: SiftParams) -> tuple[np.ndarray, np.
     return xy, np.asarray(desc).astype(np.uint8)
 
 
-def match_ratio(desc1: np.ndarray, desc2: np.ndarray, ratio: float) -> np.ndarray:
+def match_ratio(desc1: np.ndarray, desc2: np.ndarray, ratio: float, mutual: bool = False) -> np.ndarray:
     """Exact 2-NN matching (L2) from image 1 to image 2 with Lowe's ratio test.
+
+    Parameters
+    ----------
+    desc1, desc2 : (N1, 128), (N2, 128) descriptors
+    ratio : keep a match if its distance is below ``ratio`` times the second best
+    mutual : also require that the match of ``i1`` is ``i2``'s nearest neighbour in image 1
 
     Returns
     -------
@@ -243,9 +249,17 @@ def match_ratio(desc1: np.ndarray, desc2: np.ndarray, ratio: float) -> np.ndarra
     """
     if len(desc1) == 0 or len(desc2) < 2:
         return np.zeros((0, 2), np.int64)
-    knn = cv2.BFMatcher(cv2.NORM_L2).knnMatch(desc1.astype(np.float32), desc2.astype(np.float32), k=2)
+    matcher = cv2.BFMatcher(cv2.NORM_L2)
+    d1, d2 = desc1.astype(np.float32), desc2.astype(np.float32)
+    knn = matcher.knnMatch(d1, d2, k=2)
     kept = [(m[0].queryIdx, m[0].trainIdx) for m in knn if len(m) == 2 and m[0].distance < ratio * m[1].distance]
-    return np.array(kept, dtype=np.int64).reshape(-1, 2)
+    pairs = np.array(kept, dtype=np.int64).reshape(-1, 2)
+    if mutual and len(pairs):
+        nearest = np.array([(m.queryIdx, m.trainIdx) for m in matcher.match(d2, d1)], dtype=np.int64).reshape(-1, 2)
+        back = np.full(len(d2), -1, np.int64)
+        back[nearest[:, 0]] = nearest[:, 1]
+        pairs = pairs[back[pairs[:, 1]] == pairs[:, 0]]
+    return pairs
 
 
 def _digest(payload: dict) -> str:
@@ -318,9 +332,12 @@ def load_features(
 
 
 def load_correspondences(
-    dataset: Dataset, pairs: list[tuple[int, int]], params: SiftParams, cache_dir: Path
+    dataset: Dataset, pairs: list[tuple[int, int]], params: SiftParams, cache_dir: Path, mutual: bool = False
 ) -> list[tuple[np.ndarray, np.ndarray]]:
     """Ratio-test SIFT correspondences of image index pairs, from the cache or computed (then cached).
+
+    With ``mutual`` a match must also be the nearest neighbour in the other direction
+    (:func:`match_ratio`); such matches are cached under their own key.
 
     The cache file holds, per pair ``(i, j)``, the matched keypoints ``x1_i_j``, ``x2_i_j`` and their
     indices ``idx_i_j`` (M, 2) into the features of the two images.
@@ -329,7 +346,8 @@ def load_correspondences(
     -------
     per pair ``(i, j)``: ``(x_i, x_j)``, each (M, 2) raw pixels of images ``i`` and ``j``
     """
-    key = _digest({"features": _features_key(dataset, params), "ratio": params.ratio, "pairs": pairs})
+    payload = {"features": _features_key(dataset, params), "ratio": params.ratio, "pairs": pairs}
+    key = _digest({**payload, "mutual": True} if mutual else payload)
     path = cache_dir / dataset.name / f"matches-{key}.npz"
     cached = _load_npz(path)
     if cached is not None and all(f"x1_{i}_{j}" in cached and f"x2_{i}_{j}" in cached for i, j in pairs):
@@ -339,7 +357,7 @@ def load_correspondences(
     start = time.perf_counter()
     arrays: dict[str, np.ndarray] = {}
     for i, j in tqdm(pairs, desc=f"{dataset.name} matching", file=sys.stderr, leave=False):
-        idx = match_ratio(desc[i], desc[j], params.ratio)
+        idx = match_ratio(desc[i], desc[j], params.ratio, mutual)
         arrays[f"idx_{i}_{j}"] = idx
         arrays[f"x1_{i}_{j}"] = xy[i][idx[:, 0]]
         arrays[f"x2_{i}_{j}"] = xy[j][idx[:, 1]]
