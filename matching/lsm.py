@@ -11,8 +11,8 @@ with 8 unknowns per match: ``x2`` (2, the image-2 position of ``x1``), the linea
 interpolation (prefiltered, so it passes through the pixels) together with the analytic gradient
 of the interpolant: the objective is smooth (no 1/32-pixel quantization as in ``cv2.remap``), the
 Jacobian exact, and the interpolation error on fine texture smaller than with cubic convolution.
-All matches iterate together (in blocks of ``block_size``); converged or failed matches leave the
-active set.
+All matches iterate together (in blocks of ``block_size`` matches, at most ``BLOCK_SAMPLES`` template
+pixels); converged or failed matches leave the active set.
 
 Noise model (``LsmOptions.noise_model``)
     Both images carry white noise of the same variance ``sigma_n^2`` (the same camera). The
@@ -60,6 +60,7 @@ import numpy as np
 from sfm.validation import as_points, in_range, positive, same_length
 
 N_PARAMS = 8  # x2 (2), A (4, row-major), gain, offset
+BLOCK_SAMPLES = 50_000  # template pixels iterated together at most (fastest at 40 000 - 60 000)
 
 
 @dataclass(frozen=True)
@@ -81,8 +82,9 @@ class LsmOptions:
     scale_range : (lo, hi); the singular values of ``A`` must stay inside, else divergence.
     noise_model : ``"interpolation"`` (bias-corrected, calibrated covariance; default) or
         ``"white"`` (textbook least squares and covariance, optimistic); see the module docstring.
-    block_size : matches iterated together (a speed knob: blocks of a few hundred keep the arrays in
-        the CPU cache; results do not depend on it).
+    block_size : matches iterated together at most (a speed knob: blocks of a few hundred keep the
+        arrays in the CPU cache; results do not depend on it). Blocks are also capped at
+        ``BLOCK_SAMPLES`` template pixels (80 matches of 25 x 25 pixels).
     """
 
     patch_size: int = 15
@@ -196,8 +198,35 @@ def _polyval(coef: np.ndarray, t: np.ndarray) -> np.ndarray:
 def spline_coefficients(image: np.ndarray) -> np.ndarray:
     """Cubic B-spline coefficients ``c`` of an (H, W) image (mirror boundaries) such that
     ``sum_ij c_ij beta3(x - i) beta3(y - j)`` interpolates the pixel values."""
-    img = _as_image("image", image)
-    return cv2.sepFilter2D(img, cv2.CV_64F, PREFILTER, PREFILTER, borderType=cv2.BORDER_REFLECT_101)
+    return _prefilter(_as_image("image", image))
+
+
+def _prefilter(image: np.ndarray) -> np.ndarray:
+    """:func:`spline_coefficients` of a validated (H, W) float64 image."""
+    return cv2.sepFilter2D(image, cv2.CV_64F, PREFILTER, PREFILTER, borderType=cv2.BORDER_REFLECT_101)
+
+
+@dataclass(frozen=True, eq=False)
+class SplineImage:
+    """The cubic B-spline of an image, to interpolate it repeatedly without recomputing the
+    coefficients (:func:`least_squares_match` recomputes them on every call otherwise).
+
+    Build it with :meth:`from_image`. It holds the coefficients of the pixels at that time (a new,
+    read-only array): later changes of the source image are not seen.
+
+    Attributes
+    ----------
+    coefficients : (H, W) spline coefficients of the image (:func:`spline_coefficients`, read-only)
+    """
+
+    coefficients: np.ndarray
+
+    @classmethod
+    def from_image(cls, image: np.ndarray) -> SplineImage:
+        """The spline of an (H, W) grey image (validated as in :func:`least_squares_match`)."""
+        coeffs = _prefilter(_as_image("image", image))
+        coeffs.flags.writeable = False
+        return cls(coeffs)
 
 
 @dataclass(frozen=True)
@@ -216,17 +245,35 @@ class _Taps:
 
     def rows(self, keep: np.ndarray, n: int) -> _Taps:
         """The taps of the matches ``keep`` (boolean over K matches of ``n`` samples each)."""
-        sel = np.repeat(keep, n)
-        return _Taps(*(getattr(self, f)[..., sel] for f in ("ix", "iy", "tx", "ty", "wx", "wy", "dwx", "dwy")))
+        sel = (np.flatnonzero(keep)[:, None] * n + np.arange(n)).ravel()
+        fields = ("ix", "iy", "tx", "ty", "wx", "wy", "dwx", "dwy")
+        return _Taps(*(np.take(getattr(self, f), sel, axis=-1) for f in fields))
 
 
 def _bspline_weights(t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Cubic B-spline weights of the taps at -1, 0, 1, 2 for fractions ``t : (M,)`` and d/dt: (4, M) each."""
-    t2, t3, s = t * t, t * t * t, 1.0 - t
+    t2, s = t * t, 1.0 - t
     w, dw = np.empty((4, len(t))), np.empty((4, len(t)))
-    w[0], w[1], w[2], w[3] = s * s * s, 3.0 * t3 - 6.0 * t2 + 4.0, -3.0 * t3 + 3.0 * t2 + 3.0 * t + 1.0, t3
-    dw[0], dw[1], dw[2], dw[3] = -0.5 * s * s, 1.5 * t2 - 2.0 * t, -1.5 * t2 + t + 0.5, 0.5 * t2
-    return w / 6.0, dw
+    np.multiply(s, s, out=dw[0])
+    np.multiply(dw[0], s, out=w[0])
+    w[0] *= 1.0 / 6.0
+    dw[0] *= -0.5
+    np.multiply(t2, t, out=w[3])
+    w[3] *= 1.0 / 6.0
+    np.multiply(t2, 0.5, out=dw[3])
+    np.multiply(w[3], 3.0, out=w[1])  # (3 t^3 - 6 t^2 + 4) / 6 = t^3 / 2 - t^2 + 2 / 3
+    w[1] -= t2
+    w[1] += 2.0 / 3.0
+    np.multiply(dw[3], 3.0, out=dw[1])  # 1.5 t^2 - 2 t
+    dw[1] -= t
+    dw[1] -= t
+    np.add(w[0], w[1], out=w[2])  # the weights sum to one, their derivatives to zero
+    w[2] += w[3]
+    np.subtract(1.0, w[2], out=w[2])
+    np.add(dw[0], dw[1], out=dw[2])
+    dw[2] += dw[3]
+    np.negative(dw[2], out=dw[2])
+    return w, dw
 
 
 def _taps(x: np.ndarray, y: np.ndarray, shape: tuple[int, int]) -> tuple[_Taps, np.ndarray]:
@@ -245,8 +292,9 @@ def _taps(x: np.ndarray, y: np.ndarray, shape: tuple[int, int]) -> tuple[_Taps, 
 def _gather(coeffs: np.ndarray, taps: _Taps) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Spline values, d/dx and d/dy of the interpolant (M,) each at the taps."""
     w = coeffs.shape[1]
-    offs = (np.arange(4, dtype=np.int32)[:, None] * w + np.arange(4, dtype=np.int32)[None, :]).ravel()
-    vals = coeffs.ravel()[offs[:, None] + (taps.iy * w + taps.ix)[None, :]].reshape(4, 4, -1)  # [row, col, m]
+    offs = (np.arange(4)[:, None] * w + np.arange(4)[None, :]).ravel()
+    base = taps.iy.astype(np.intp) * w + taps.ix
+    vals = np.take(coeffs.ravel(), offs[:, None] + base[None, :]).reshape(4, 4, -1)  # [row, col, m]
     along_x = np.einsum("abm,bm->am", vals, taps.wx)
     along_dx = np.einsum("abm,bm->am", vals, taps.dwx)
     return (np.einsum("am,am->m", along_x, taps.wy), np.einsum("am,am->m", along_dx, taps.wy),
@@ -376,14 +424,22 @@ def _gradient_noise_normal(taps: _Taps, d: np.ndarray, gain: np.ndarray, wts: np
     qx, qy = _polyval(_Q, taps.tx).reshape(shape), _polyval(_Q, taps.ty).reshape(shape)
     sx, sy = 0.5 * _polyval(_DQ, taps.tx).reshape(shape), 0.5 * _polyval(_DQ, taps.ty).reshape(shape)
     rx, ry = _polyval(_QD, taps.tx).reshape(shape), _polyval(_QD, taps.ty).reshape(shape)
-    g = gain[:, None, None]
-    Ux, Uy, Un = np.zeros((k, N_PARAMS, n)), np.zeros((k, N_PARAMS, n)), np.zeros((k, N_PARAMS, n))
-    Ux[:, 0:1], Ux[:, 2:4] = g, g * d  # columns carrying dn/dx: x2_x, A_00, A_01 (see _jacobian)
-    Uy[:, 1:2], Uy[:, 4:6] = g, g * d  # columns carrying dn/dy: x2_y, A_10, A_11
-    Un[:, 6] = 1.0  # the gain column holds the noisy values
-    U = (Ux, Uy, Un)
+    V = np.concatenate([np.ones((k, 1, n)), d], axis=1) * gain[:, None, None]  # (K, 3, n): gain (1, d_x, d_y)
+    # the noise's gradient enters the columns (x2_x, A_00, A_01) as V^T dn/dx and (x2_y, A_10, A_11) as
+    # V^T dn/dy (see _jacobian); the noise itself the gain column
+    cols = (np.array([0, 2, 3]), np.array([1, 4, 5]))
     S = ((rx * qy, sx * sy, sx * qy), (sx * sy, qx * ry, qx * sy), (sx * qy, qx * sy, qx * qy))
-    return sum((U[a] * (S[a][b] * wts)[:, None, :]) @ U[b].transpose(0, 2, 1) for a in range(3) for b in range(3))
+    out = np.zeros((k, N_PARAMS, N_PARAMS))
+    for a in range(2):
+        for b in range(a, 2):
+            block = (V * (S[a][b] * wts)[:, None, :]) @ V.transpose(0, 2, 1)
+            out[:, cols[a][:, None], cols[b][None, :]] = block
+            out[:, cols[b][:, None], cols[a][None, :]] = block.transpose(0, 2, 1)
+        cross = (V * (S[a][2] * wts)[:, None, :]).sum(axis=2)  # (K, 3)
+        out[:, cols[a], 6] = cross
+        out[:, 6, cols[a]] = cross
+    out[:, 6, 6] = (S[2][2] * wts).sum(axis=1)
+    return out
 
 
 def _noise_gradient(k2: np.ndarray, dk2: np.ndarray, d: np.ndarray, gain: np.ndarray, wts: np.ndarray) -> np.ndarray:
@@ -475,14 +531,16 @@ def _initial_state(x2: np.ndarray, A: np.ndarray) -> _State:
 
 
 def _start_radiometry(state: _State, idx: np.ndarray, coeffs2: np.ndarray, template: np.ndarray,
-                      d_all: np.ndarray) -> np.ndarray:
+                      d_all: np.ndarray) -> tuple[np.ndarray, tuple]:
     """Gain and offset of the matches ``idx`` from the moments of template and initial patch; returns
-    the indices whose initial patch lies inside image 2."""
-    _, values, _, inside = _sample(coeffs2, state.x2[idx], state.A[idx], d_all[idx])
+    the indices whose initial patch lies inside image 2 and their :func:`_sample` (the first iterate's)."""
+    taps, values, grad, inside = _sample(coeffs2, state.x2[idx], state.A[idx], d_all[idx])
     s_t, s_v = template[idx].std(axis=1), values.std(axis=1)
     state.gain[idx] = np.where(s_v > 0, s_t / np.where(s_v > 0, s_v, 1.0), 1.0)
     state.offset[idx] = template[idx].mean(axis=1) - state.gain[idx] * values.mean(axis=1)
-    return idx[inside]
+    if not inside.all():
+        taps, values, grad = taps.rows(inside, values.shape[1]), values[inside], grad[inside]
+    return idx[inside], (taps, values, grad, inside[inside])
 
 
 def _sample(coeffs2: np.ndarray, x2: np.ndarray, A: np.ndarray, d: np.ndarray):
@@ -497,14 +555,18 @@ def _sample(coeffs2: np.ndarray, x2: np.ndarray, A: np.ndarray, d: np.ndarray):
 
 
 def _iterate(state: _State, active: np.ndarray, it: int, coeffs2: np.ndarray, template: np.ndarray,
-             d_all: np.ndarray, x2_start: np.ndarray, wts: np.ndarray, opt: LsmOptions) -> np.ndarray:
+             d_all: np.ndarray, x2_start: np.ndarray, wts: np.ndarray, opt: LsmOptions,
+             sample: tuple | None = None) -> np.ndarray:
     """One Gauss-Newton step of the matches ``active`` (indices); finalizes the converged ones in
-    ``state`` and returns the indices still active."""
+    ``state`` and returns the indices still active. ``sample``: :func:`_sample` at the current iterate
+    when already known."""
     d, gain = d_all[active], state.gain[active]
-    taps, values, grad, inside = _sample(coeffs2, state.x2[active], state.A[active], d)
+    if sample is None:
+        sample = _sample(coeffs2, state.x2[active], state.A[active], d)
+    taps, values, grad, inside = sample
     Jt = _jacobian(grad, values, d, gain)
     r = template[active] - (gain[:, None] * values + state.offset[active, None])
-    JtW = Jt * wts
+    JtW = Jt if opt.gaussian_sigma is None else Jt * wts  # unit weights: skip the product
     N = JtW @ Jt.transpose(0, 2, 1)
     rhs = (JtW @ r[..., None])[..., 0]
     if opt.noise_model == "interpolation":  # gradient of the noise-corrected cost, see the module docstring
@@ -535,13 +597,15 @@ def _iterate(state: _State, active: np.ndarray, it: int, coeffs2: np.ndarray, te
     return active[~bad & ~done]
 
 
-def least_squares_match(image1: np.ndarray, image2: np.ndarray, x1: np.ndarray, x2: np.ndarray,
+def least_squares_match(image1: np.ndarray, image2: np.ndarray | SplineImage, x1: np.ndarray, x2: np.ndarray,
                         A: np.ndarray | None = None, options: LsmOptions | None = None) -> LsmResult:
     """Affine least-squares matching of all pairs ``(x1[k], x2[k])`` at once.
 
     Parameters
     ----------
-    image1, image2 : (H, W) float64 grey images in [0, 1] (the same pyramid level)
+    image1, image2 : (H, W) float64 grey images in [0, 1] (the same pyramid level); ``image2`` may be
+        a :class:`SplineImage` (``SplineImage.from_image(image2)``, built once and passed to every
+        call that matches into that image: the spline coefficients are then not recomputed)
     x1 : (N, 2) pixels, template centres in image 1 (fixed)
     x2 : (N, 2) pixels, approximate positions of ``x1`` in image 2
     A : (N, 2, 2) approximate linear parts of the affine image 1 -> image 2 (identity when omitted;
@@ -556,20 +620,24 @@ def least_squares_match(image1: np.ndarray, image2: np.ndarray, x1: np.ndarray, 
     opt = options or LsmOptions()
     if not isinstance(opt, LsmOptions):
         raise ValueError(f"options: expected LsmOptions, got {type(opt).__name__}")
-    img1, img2 = _as_image("image1", image1), _as_image("image2", image2)
+    img1 = _as_image("image1", image1)
+    if isinstance(image2, SplineImage):
+        coeffs2 = image2.coefficients
+    else:
+        coeffs2 = _prefilter(_as_image("image2", image2))
     p1, p2 = as_points("x1", x1), as_points("x2", x2)
     same_length(("x1", "x2"), p1, p2)
     wts = _weights(opt)
     template, d_all, ok_template = _template(img1, p1, opt.radius)
-    coeffs2 = spline_coefficients(img2)
     state = _initial_state(p2, _as_affines(A, len(p1)))
     candidates = np.flatnonzero(ok_template)
-    for start in range(0, len(candidates), opt.block_size):  # blocks keep the arrays in cache
-        active = _start_radiometry(state, candidates[start:start + opt.block_size], coeffs2, template, d_all)
+    block = max(1, min(opt.block_size, BLOCK_SAMPLES // len(wts)))
+    for start in range(0, len(candidates), block):  # blocks keep the arrays in cache
+        active, sample = _start_radiometry(state, candidates[start:start + block], coeffs2, template, d_all)
         for it in range(opt.max_iterations):
             if active.size == 0:
                 break
-            active = _iterate(state, active, it, coeffs2, template, d_all, p2, wts, opt)
+            active = _iterate(state, active, it, coeffs2, template, d_all, p2, wts, opt, sample if it == 0 else None)
 
     sigma = np.sqrt(np.maximum(_largest_eigenvalue(np.where(state.converged[:, None, None], state.cov, 0.0)), 0.0))
     sigma[~state.converged] = np.nan

@@ -16,7 +16,7 @@ import pytest
 import scipy.ndimage as ndi
 
 from matching import lsm
-from matching.lsm import LsmOptions, interpolated_noise_factor, least_squares_match, sample_spline
+from matching.lsm import LsmOptions, SplineImage, interpolated_noise_factor, least_squares_match, sample_spline
 
 SUPER = 4
 NOISE = 2.0 / 255.0  # grey levels of [0, 1]
@@ -347,6 +347,51 @@ def test_arguments_are_validated(shift_pair):
         least_squares_match(im1, im2, np.zeros((3, 2)), np.zeros((3, 2)), np.zeros((3, 3, 3)))
     with pytest.raises(ValueError, match="image2"):
         least_squares_match(im1, im2[..., None], np.zeros((3, 2)), np.zeros((3, 2)))
+
+
+# --------------------------------------------------------------------------- precomputed spline, blocks
+
+
+def _assert_same_results(a, b) -> None:
+    for field in ("x2", "A", "gain", "offset", "ccc", "cov", "sigma", "noise"):
+        np.testing.assert_allclose(getattr(a, field), getattr(b, field), rtol=1e-9, atol=1e-12, err_msg=field)
+    for field in ("iterations", "converged", "success"):
+        np.testing.assert_array_equal(getattr(a, field), getattr(b, field), err_msg=field)
+
+
+def test_spline_image_gives_the_same_results_and_is_immutable(affine_pair):
+    im1, im2, t = affine_pair
+    rng = np.random.default_rng(80)
+    a, b = add_noise(im1, 81), add_noise(im2, 82)
+    x1 = grid_points(35, 125, 10, rng)
+    start = x1 @ AFFINE.T + t + rng.uniform(-1, 1, x1.shape)
+    spline = SplineImage.from_image(b)
+    np.testing.assert_array_equal(spline.coefficients, lsm.spline_coefficients(b))
+    for opt in (LsmOptions(), LsmOptions(gaussian_sigma=4.0), LsmOptions(noise_model="white")):
+        res = least_squares_match(a, b, x1, start, options=opt)
+        assert res.success.mean() > 0.9
+        _assert_same_results(least_squares_match(a, spline, x1, start, options=opt), res)
+    before = spline.coefficients.copy()
+    b[:] = 0.0  # later changes of the source image are not seen
+    np.testing.assert_array_equal(spline.coefficients, before)
+    with pytest.raises(ValueError):
+        spline.coefficients[0, 0] = 1.0
+    with pytest.raises(ValueError, match="image"):
+        SplineImage.from_image(np.zeros((3, 50)))
+
+
+def test_results_do_not_depend_on_the_block_size(affine_pair):
+    im1, im2, t = affine_pair
+    rng = np.random.default_rng(90)
+    a, b = add_noise(im1, 91), add_noise(im2, 92)
+    x1 = np.vstack([grid_points(35, 125, 10, rng), [[1.0, 80.0], [150.0, 3.0]]])  # two templates outside
+    start = x1 @ AFFINE.T + t + rng.uniform(-1, 1, x1.shape)
+    start[5] += 30.0  # diverges
+    ref = least_squares_match(a, b, x1, start, options=LsmOptions(patch_size=25))
+    assert ref.success.sum() > 0.8 * len(x1) and not ref.converged[[5, -2, -1]].any()
+    for block in (1, 7, 1000):
+        _assert_same_results(least_squares_match(a, b, x1, start, options=LsmOptions(patch_size=25, block_size=block)),
+                             ref)
 
 
 # --------------------------------------------------------------------------- speed
