@@ -56,7 +56,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bench_common import DATASETS_ROOT, DEFAULT_CACHE, log
+from bench_common import DATASETS_ROOT, DEFAULT_CACHE, colmap_reconstruct, log
 from sfm.bundle import BundleOptions, BundleProblem, perturb_problem, problem_from_scene
 from sfm.geometry.camera import Camera, read_cameras_txt
 from sfm.geometry.rigid import Rigid3
@@ -131,26 +131,11 @@ def fountain_reconstruction(cache: Path):
     for src in sorted((FOUNTAIN / "images").glob("*.jpg")):
         image = cv2.imread(str(src))
         cv2.imwrite(str(images / src.name), cv2.resize(image, (small.width, small.height), interpolation=cv2.INTER_AREA))
-    database = folder / "database.db"
-    database.unlink(missing_ok=True)
     start = time.perf_counter()
-    reader = pycolmap.ImageReaderOptions()
-    reader.camera_model = "PINHOLE"
-    reader.camera_params = ",".join(repr(float(p)) for p in small.to_pycolmap().params)
-    pycolmap.extract_features(database, images, camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader)
-    pycolmap.match_exhaustive(database)
-    options = pycolmap.IncrementalPipelineOptions()
-    options.ba_refine_focal_length = False
-    options.ba_refine_principal_point = False
-    options.ba_refine_extra_params = False
-    options.mapper.abs_pose_refine_focal_length = False
-    options.mapper.abs_pose_refine_extra_params = False
-    options.random_seed = 0  # COLMAP's threads still make reruns differ slightly: the model is cached
-    out = folder / "mapping"
-    maps = pycolmap.incremental_mapping(database, images, out, options)
+    maps, _ = colmap_reconstruct(images, small, folder / "mapping")
     if not maps:
         raise RuntimeError("fountain: pycolmap.incremental_mapping reconstructed nothing")
-    rec = max(maps.values(), key=lambda r: r.num_reg_images())
+    rec = max(maps, key=lambda r: r.num_reg_images())
     with atomic_path(model, directory=True) as tmp:
         rec.write(str(tmp))
     log(f"fountain: COLMAP reconstructed {rec.num_reg_images()} images, {rec.num_points3D()} points "

@@ -38,7 +38,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from bench_common import DATASETS_ROOT, DatasetError, discover_sets, log  # noqa: E402
+from bench_common import DATASETS_ROOT, DatasetError, colmap_reconstruct, discover_sets, log  # noqa: E402
 
 from sfm.evaluation import evaluate_reconstruction  # noqa: E402
 from sfm.geometry.camera import read_cameras_txt  # noqa: E402
@@ -78,29 +78,9 @@ def run_ours(images: Path, camera_file: Path, work: Path, workers: int) -> tuple
 
 
 def run_colmap(images: Path, camera_file: Path, work: Path) -> tuple[list, float]:
-    """COLMAP (pycolmap) with the known intrinsics held fixed; all its models."""
-    import pycolmap
-
-    camera = read_cameras_txt(camera_file)[min(read_cameras_txt(camera_file))].to_pycolmap()
-    folder = work / "colmap"
-    shutil.rmtree(folder, ignore_errors=True)
-    folder.mkdir(parents=True)
-    database = folder / "database.db"
-    t0 = time.perf_counter()
-    reader = pycolmap.ImageReaderOptions()
-    reader.camera_model = camera.model.name
-    reader.camera_params = ",".join(repr(float(p)) for p in camera.params)
-    pycolmap.extract_features(database, images, camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader)
-    pycolmap.match_exhaustive(database)
-    options = pycolmap.IncrementalPipelineOptions()
-    options.ba_refine_focal_length = False
-    options.ba_refine_principal_point = False
-    options.ba_refine_extra_params = False
-    options.mapper.abs_pose_refine_focal_length = False
-    options.mapper.abs_pose_refine_extra_params = False
-    options.random_seed = 0
-    maps = pycolmap.incremental_mapping(database, images, folder / "sparse", options)
-    return list(maps.values()), time.perf_counter() - t0
+    """COLMAP with the set's intrinsics held fixed (:func:`bench_common.colmap_reconstruct`)."""
+    cameras = read_cameras_txt(camera_file)
+    return colmap_reconstruct(images, cameras[min(cameras)], work / "colmap")
 
 
 def main(argv: list[str] | None = None) -> int:
