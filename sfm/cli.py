@@ -25,11 +25,9 @@ from pathlib import Path
 
 import numpy as np
 
+from sfm.inputs import InputError, read_known_cameras
+
 log = logging.getLogger("sfm")
-
-
-class InputError(Exception):
-    """Bad user input: the message names the file and the problem."""
 
 
 def read_matches(path: Path) -> tuple[np.ndarray, np.ndarray]:
@@ -62,16 +60,7 @@ def read_matches(path: Path) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _first_camera(path: Path):
-    from sfm.geometry.camera import read_cameras_txt
-
-    if not path.is_file():
-        raise InputError(f"{path}: no such file")
-    try:
-        cameras = read_cameras_txt(path)
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputError(f"{path}: cannot read ({exc})") from None
-    except ValueError as exc:
-        raise InputError(str(exc)) from None
+    cameras = read_known_cameras(path)
     return cameras[min(cameras)]
 
 
@@ -129,7 +118,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 def cmd_reconstruct(args: argparse.Namespace) -> int:
-    from sfm.inputs import InputError as ReconstructInputError
+    from sfm.inputs import prepare_output_folder
     from sfm.reconstruct import ReconstructOptions, reconstruct
 
     try:
@@ -139,8 +128,6 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
     out = args.out
     handler = None
     try:
-        from sfm.inputs import prepare_output_folder
-
         prepare_output_folder(out)
         log_tmp = out / ".reconstruct.log.tmp"
         handler = logging.FileHandler(log_tmp, mode="w", encoding="utf-8")
@@ -149,8 +136,6 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
         log.addHandler(handler)
         log.setLevel(logging.DEBUG)
         result = reconstruct(args.images, out, args.camera, options)
-    except ReconstructInputError as exc:
-        raise InputError(str(exc)) from None
     finally:
         if handler is not None:
             log.removeHandler(handler)

@@ -45,6 +45,7 @@ from sfm.geometry.camera import Camera
 from sfm.inputs import InputError, check_camera_fits, initial_camera, list_images, prepare_output_folder, read_known_cameras
 from sfm.io_utils import atomic_path
 from sfm.orientation import Block, SequenceOptions, from_pair_matches, orient_sequence
+from sfm.orientation.block import block_problem
 from sfm.outputs import point_colors, write_colmap_model, write_ply, write_report
 from sfm.validation import at_least
 
@@ -151,10 +152,10 @@ def _load(paths: Iterable[Path]) -> tuple[list[Image], list[Path], dict]:
     return images, used, unreadable
 
 
-def _cameras(images: Sequence[Image], paths: Sequence[Path], camera_file: Path | None) -> tuple[list[Camera], dict]:
+def _cameras(images: Sequence[Image], paths: Sequence[Path], camera_file: Path | None,
+             known: dict[int, Camera] | None) -> tuple[list[Camera], dict]:
     """One camera per image (shared objects where they are one camera) and how they were chosen."""
     if camera_file is not None:
-        known = read_known_cameras(camera_file)
         cam = known[min(known)]
         for image, path in zip(images, paths):
             check_camera_fits(cam, path, image.gray.shape[1], image.gray.shape[0], camera_file)
@@ -170,21 +171,10 @@ def _cameras(images: Sequence[Image], paths: Sequence[Path], camera_file: Path |
     return cams, {"source": "EXIF or default", "per_image": sources, "cameras": len(shared), "refined": True}
 
 
-def _problem(block: Block) -> tuple[BundleProblem, list[Camera]]:
-    unique: dict[Camera, int] = {}
-    image_camera = np.array([unique.setdefault(c, len(unique)) for c in block.cameras], np.int64)
-    cov = block.obs_cov
-    if cov is not None and not np.isfinite(cov).all():
-        cov = None
-    problem = BundleProblem(cameras=tuple(unique), image_camera=image_camera, poses=block.poses, points=block.points,
-                            image_index=block.obs_view, point_index=block.obs_point, pixels=block.obs_pixel,
-                            covariances=cov)
-    return problem, list(unique)
-
-
 def final_adjustment(block: Block, refine_intrinsics: bool, options: ReconstructOptions) -> tuple[BundleProblem, dict]:
     """The final robust bundle adjustment of a model: the adjusted problem and its report."""
-    problem, _ = _problem(block)
+    # weighted by the LSM covariances only when every observation has one
+    problem = block_problem(block, weighted=block.obs_cov is not None and bool(np.isfinite(block.obs_cov).all()))
     ba = BundleOptions(loss=options.final_loss, loss_scale=options.final_loss_scale,
                        outlier_threshold=options.final_outlier_threshold, refine_focal=refine_intrinsics,
                        refine_distortion=refine_intrinsics, compute_covariance=options.covariances)
@@ -213,8 +203,7 @@ def final_adjustment(block: Block, refine_intrinsics: bool, options: Reconstruct
     if result.covariance is not None:
         cov = result.covariance
         pose_std = np.sqrt(np.clip(np.diagonal(cov.poses, axis1=1, axis2=2), 0, None))
-        for v, entry in per_image.items():
-            k = int(np.flatnonzero(block.images == v)[0])
+        for k, entry in enumerate(per_image.values()):  # in block order, like the poses
             entry["pose_std"] = {"rotation_deg": np.degrees(pose_std[k, :3]).tolist(), "translation": pose_std[k, 3:].tolist()}
         pstd = np.sqrt(np.clip(np.trace(cov.points[pts], axis1=1, axis2=2), 0, None))
         report["point_std_median"] = float(np.median(pstd)) if len(pstd) else None
@@ -233,8 +222,7 @@ def reconstruct(images_dir: str | Path, out_dir: str | Path, camera_file: str | 
     listing = list_images(images_dir)
     out = prepare_output_folder(out_dir)
     camera_path = Path(camera_file) if camera_file is not None else None
-    if camera_path is not None:
-        read_known_cameras(camera_path)  # fail early on a bad file
+    known = read_known_cameras(camera_path) if camera_path is not None else None  # fails early on a bad file
     report: dict = {"images_dir": str(listing.folder), "out_dir": str(out), "seed": options.seed,
                     "workers": options.workers, "stages": {},
                     "skipped_files": [p.name for p in listing.skipped]}
@@ -248,7 +236,7 @@ def reconstruct(images_dir: str | Path, out_dir: str | Path, camera_file: str | 
             raise InputError(f"{listing.folder}: {len(images)} readable image(s); at least 2 are needed"
                              + (f" ({'; '.join(unreadable.values())})" if unreadable else ""))
         names = [p.name for p in paths]
-        cameras, cam_report = _cameras(images, paths, camera_path)
+        cameras, cam_report = _cameras(images, paths, camera_path, known)
         report["intrinsics"] = cam_report
         with _Stage(report, "features") as st:
             features = _map(pool, partial(prepare_image, options=options.features), images, "features", options.progress)

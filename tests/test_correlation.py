@@ -2,10 +2,8 @@
 
 from __future__ import annotations
 
-import cv2
 import numpy as np
 import pytest
-import scipy.ndimage as ndi
 
 from matching.correlation import (
     Matches,
@@ -16,8 +14,8 @@ from matching.correlation import (
     normalize_patches,
 )
 from matching.lsm import least_squares_match
+from texture_warps import noise_texture, render
 
-SUPER = 4
 NOISE = 2.0 / 255.0
 ROTATION = np.radians(40.0)
 
@@ -26,21 +24,8 @@ ROTATION = np.radians(40.0)
 
 
 def texture(rng: np.random.Generator, shape: tuple[int, int]) -> np.ndarray:
-    """Supersampled (4H, 4W) texture: smoothed noise at 1, 2 and 4 output pixels."""
-    hs, ws = shape[0] * SUPER, shape[1] * SUPER
-    out = sum(a * cv2.GaussianBlur(rng.standard_normal((hs, ws)), (0, 0), s * SUPER)
-              for s, a in ((1.0, 1.0), (2.0, 1.4), (4.0, 2.0)))
-    return 0.5 + 0.13 * (out - out.mean()) / out.std()
-
-
-def render(hi: np.ndarray, M: np.ndarray, t: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
-    """(H, W) image of the texture mapped by ``x2 = M x1 + t`` (spline warp, box-averaged pixels)."""
-    Mi = np.linalg.inv(M)
-    T = SUPER * np.asarray(t) + 1.5 - 1.5 * M @ np.ones(2)
-    swap = np.array([[0, 1], [1, 0]])
-    warped = ndi.affine_transform(hi, swap @ Mi @ swap, offset=swap @ (-Mi @ T),
-                                  output_shape=(shape[0] * SUPER, shape[1] * SUPER), order=3, mode="mirror")
-    return cv2.resize(warped, (shape[1], shape[0]), interpolation=cv2.INTER_AREA)
+    """Supersampled texture: smoothed noise at 1, 2 and 4 output pixels."""
+    return noise_texture(rng, shape, ((1.0, 1.0), (2.0, 1.4), (4.0, 2.0)))
 
 
 def rotation(a: float) -> np.ndarray:

@@ -86,7 +86,6 @@ def test_agrees_with_pycolmap_alignment():
 def test_cli_evaluate_and_bad_input(tmp_path, capsys):
     ref = _scene(5)
     cam = pycolmap.Camera(model="PINHOLE", width=1000, height=800, params=[900, 900, 500, 400], camera_id=1)
-    recs = {}
     sim = Similarity(0.5, so3_exp(np.array([0.0, 0.3, 0.0])), np.array([0.0, 1.0, 0.0]))
     for label, poses in (("gt", ref), ("model", _moved(ref, sim))):
         rec = pycolmap.Reconstruction()
@@ -95,7 +94,6 @@ def test_cli_evaluate_and_bad_input(tmp_path, capsys):
             rec.add_image_with_trivial_frame(pycolmap.Image(name=name, camera_id=1, image_id=i), poses[name].to_pycolmap())
         (tmp_path / label).mkdir()
         rec.write(str(tmp_path / label))
-        recs[label] = rec
     assert main(["evaluate", str(tmp_path / "model"), str(tmp_path / "gt")]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["registered"] == 12 and out["images"] == 12 and out["pos_err_max"] < 1e-9

@@ -13,12 +13,11 @@ import time
 import cv2
 import numpy as np
 import pytest
-import scipy.ndimage as ndi
 
 from matching import lsm
 from matching.lsm import LsmOptions, SplineImage, interpolated_noise_factor, least_squares_match, sample_spline
+from texture_warps import noise_texture, render
 
-SUPER = 4
 NOISE = 2.0 / 255.0  # grey levels of [0, 1]
 
 
@@ -26,23 +25,8 @@ NOISE = 2.0 / 255.0  # grey levels of [0, 1]
 
 
 def texture(rng: np.random.Generator, shape: tuple[int, int], sigmas=(1.0, 2.0, 4.0)) -> np.ndarray:
-    """Supersampled (4H, 4W) texture: sum of smoothed noises, sigmas in output pixels, grey ~0.5 +- 0.13."""
-    hs, ws = shape[0] * SUPER, shape[1] * SUPER
-    out = np.zeros((hs, ws))
-    for s, a in zip(sigmas, (1.0, 0.7, 0.5, 0.4)):
-        n = cv2.GaussianBlur(rng.standard_normal((hs, ws)), (0, 0), s * SUPER)
-        out += a * n / n.std()
-    return 0.5 + 0.13 * (out - out.mean()) / out.std()
-
-
-def render(hi: np.ndarray, M: np.ndarray, t: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
-    """(H, W) image showing the texture ``hi`` mapped by ``x2 = M x1 + t`` (pixels of the output)."""
-    Mi = np.linalg.inv(M)
-    T = SUPER * np.asarray(t) + 1.5 - 1.5 * M @ np.ones(2)  # the same map on the supersampled grid
-    swap = np.array([[0, 1], [1, 0]])  # scipy works in (row, col)
-    warped = ndi.affine_transform(hi, swap @ Mi @ swap, offset=swap @ (-Mi @ T),
-                                  output_shape=(shape[0] * SUPER, shape[1] * SUPER), order=3, mode="mirror")
-    return cv2.resize(warped, (shape[1], shape[0]), interpolation=cv2.INTER_AREA)
+    """Supersampled texture: sum of smoothed noises, sigmas in output pixels, grey ~0.5 +- 0.13."""
+    return noise_texture(rng, shape, tuple(zip(sigmas, (1.0, 0.7, 0.5, 0.4))), normalize_components=True)
 
 
 def affine(rot_deg: float = 0.0, scale: float = 1.0, shear: float = 0.0) -> np.ndarray:

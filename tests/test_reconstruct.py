@@ -79,7 +79,8 @@ def test_bad_input_gives_a_message_and_no_output(tmp_path, capsys):
     (text / "a.txt").write_text("x")
     code, err = _run(capsys, text, "-o", tmp_path / "o2")
     assert code == 2 and "none with an image ending" in err
-    single = _images(tmp_path / "s", ["0002.jpg"]) if (tmp_path / "s").mkdir() is None else None
+    (tmp_path / "s").mkdir()
+    single = _images(tmp_path / "s", ["0002.jpg"])
     code, err = _run(capsys, single, "-o", tmp_path / "o3", "--camera", CAMERA)
     assert code == 2 and "at least 2" in err
     broken = tmp_path / "broken"

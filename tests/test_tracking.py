@@ -5,32 +5,18 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import pytest
-import scipy.ndimage as ndi
 
 from matching.lsm import LsmOptions
 from matching.tracking import TrackOptions, to_finer_level, track_to_level0
+from texture_warps import noise_texture, render
 
-SUPER = 4
 NOISE = 2.0 / 255.0
 LEVEL = 2
 
 
 def texture(rng: np.random.Generator, shape: tuple[int, int]) -> np.ndarray:
-    """Supersampled (4H, 4W) texture: smoothed noise at 1 to 8 output pixels (structure on every level)."""
-    hs, ws = shape[0] * SUPER, shape[1] * SUPER
-    out = sum(a * cv2.GaussianBlur(rng.standard_normal((hs, ws)), (0, 0), s * SUPER)
-              for s, a in ((1.0, 1.0), (2.0, 1.4), (4.0, 2.0), (8.0, 2.8)))
-    return 0.5 + 0.13 * (out - out.mean()) / out.std()
-
-
-def render(hi: np.ndarray, M: np.ndarray, t: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
-    """(H, W) image of the texture mapped by ``x2 = M x1 + t`` (spline warp, box-averaged pixels)."""
-    Mi = np.linalg.inv(M)
-    T = SUPER * np.asarray(t) + 1.5 - 1.5 * M @ np.ones(2)
-    swap = np.array([[0, 1], [1, 0]])
-    warped = ndi.affine_transform(hi, swap @ Mi @ swap, offset=swap @ (-Mi @ T),
-                                  output_shape=(shape[0] * SUPER, shape[1] * SUPER), order=3, mode="mirror")
-    return cv2.resize(warped, (shape[1], shape[0]), interpolation=cv2.INTER_AREA)
+    """Supersampled texture: smoothed noise at 1 to 8 output pixels (structure on every level)."""
+    return noise_texture(rng, shape, ((1.0, 1.0), (2.0, 1.4), (4.0, 2.0), (8.0, 2.8)))
 
 
 def pyramid(image: np.ndarray, levels: int) -> list[np.ndarray]:

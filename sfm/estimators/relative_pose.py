@@ -52,13 +52,6 @@ def retract(pose: Rigid3, delta: np.ndarray) -> Rigid3:
     return Rigid3(*_retract(pose.rotation, t, np.asarray(delta, dtype=np.float64)))
 
 
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Row-wise cross products of ``(..., 3)`` arrays (cheaper than np.cross for small stacks)."""
-    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
-    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
-    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
-
-
 def sampson_residuals_and_jacobian(pose: Rigid3, x1: np.ndarray, x2: np.ndarray, focal1=1.0, focal2=1.0
                                    ) -> tuple[np.ndarray, np.ndarray]:
     """Signed Sampson errors and their derivatives w.r.t. the increment of :func:`retract`.

@@ -292,12 +292,16 @@ class AdjustResult:
     reason: str = ""
 
 
-def _problem(block: Block) -> BundleProblem:
+def block_problem(block: Block, weighted: bool = True) -> BundleProblem:
+    """The block as a :class:`~sfm.bundle.problem.BundleProblem` (equal cameras shared).
+
+    With ``weighted`` the observations carry :func:`observation_covariances`, else unit weights.
+    """
     unique: dict[Camera, int] = {}
     image_camera = np.array([unique.setdefault(c, len(unique)) for c in block.cameras], np.int64)
     return BundleProblem(cameras=tuple(unique), image_camera=image_camera, poses=block.poses, points=block.points,
                          image_index=block.obs_view, point_index=block.obs_point, pixels=block.obs_pixel,
-                         covariances=observation_covariances(block.obs_cov))
+                         covariances=observation_covariances(block.obs_cov) if weighted else None)
 
 
 def adjust_block(block: Block, options: AdjustOptions | None = None) -> AdjustResult:
@@ -326,7 +330,7 @@ def adjust_block(block: Block, options: AdjustOptions | None = None) -> AdjustRe
         ba = BundleOptions(loss=options.loss, loss_scale=options.loss_scale, outlier_threshold=options.outlier_threshold,
                            max_rounds=options.max_rounds, max_iterations=options.max_iterations, gauge="two_cams",
                            compute_covariance=options.compute_covariance)
-        result = bundle_adjust(_problem(block), ba)
+        result = bundle_adjust(block_problem(block), ba)
     except ValueError as exc:
         report["seconds"] = round(time.perf_counter() - t0, 4)
         return AdjustResult(False, None, report, f"bundle adjustment: {exc}")
