@@ -227,7 +227,9 @@ def load_image(path: str | Path) -> Image:
         gray = pixels / full_scale
     elif pixels.ndim == 3 and pixels.shape[2] in (3, 4):
         rgb = pixels[:, :, 2::-1]  # BGR(A) -> RGB, alpha dropped
-        gray = rgb.astype(np.float64) @ np.array(LUMA_WEIGHTS) / full_scale
+        gray = rgb[:, :, 0] * (LUMA_WEIGHTS[0] / full_scale)  # channel by channel: no (H, W, 3) float copy
+        for c in (1, 2):
+            gray += rgb[:, :, c] * (LUMA_WEIGHTS[c] / full_scale)
     else:
         raise ImageError(f"{p}: unsupported channel layout {pixels.shape}")
     if bit_depth == 16:

@@ -12,7 +12,11 @@ interpolation (prefiltered, so it passes through the pixels) together with the a
 of the interpolant: the objective is smooth (no 1/32-pixel quantization as in ``cv2.remap``), the
 Jacobian exact, and the interpolation error on fine texture smaller than with cubic convolution.
 All matches iterate together (in blocks of ``block_size`` matches, at most ``BLOCK_SAMPLES`` template
-pixels); converged or failed matches leave the active set.
+pixels); converged or failed matches leave the active set. The iteration has two phases: a coarse
+one on every ``coarse_step``-th row and column of the template (a quarter of the pixels for step 2)
+until the steps fall below ``coarse_tolerance``, then the whole template until they fall below
+``tolerance``; the result is that of the whole template (the coarse phase only brings the start
+closer, at a quarter of the cost per iteration, and drops most diverging candidates cheaply).
 
 Noise model (``LsmOptions.noise_model``)
     Both images carry white noise of the same variance ``sigma_n^2`` (the same camera). The
@@ -30,9 +34,10 @@ Noise model (``LsmOptions.noise_model``)
       ``cov = sigma_n^2 (b^T b + gain^2 (K^T b)^T (K^T b))``, ``K^T b`` accumulated on image 2's grid;
     * the expected cost ``sigma_n^2 sum_k w_k (1 + gain^2 |K_k(p)|^2)`` depends on the sub-pixel
       position, so plain least squares is *biased* towards half-pixel positions (about 0.5 sigma of
-      the shift for a pure translation at 2 grey levels of noise). We minimise the corrected cost
-      ``1/2 sum_k w_k r_k^2 - 1/2 sigma_n^2 gain^2 sum_k w_k |K_k(p)|^2`` whose expectation no longer
-      depends on the noise (it also removes the noise's attenuation of ``gain``);
+      the shift for a pure translation at 2 grey levels of noise). The estimate is the minimum of the
+      corrected cost ``1/2 sum_k w_k r_k^2 - 1/2 sigma_n^2 gain^2 sum_k w_k |K_k(p)|^2`` whose
+      expectation no longer depends on the noise (it also removes the noise's attenuation of
+      ``gain``), reached by one Newton step from the converged plain least-squares solution;
     * the Jacobian comes from the noisy image 2 (errors in variables): ``N = J^T W J`` is inflated
       by the noise's own gradients, while those gradients times the template's noise add to the
       error (together about 10 % of the variance at 2 grey levels on our test texture). The sandwich
@@ -85,6 +90,10 @@ class LsmOptions:
     block_size : matches iterated together at most (a speed knob: blocks of a few hundred keep the
         arrays in the CPU cache; results do not depend on it). Blocks are also capped at
         ``BLOCK_SAMPLES`` template pixels (80 matches of 25 x 25 pixels).
+    coarse_step : the coarse phase iterates on every ``coarse_step``-th template row and column
+        through the centre (1: no coarse phase; also none when that leaves fewer than 7 x 7 pixels)
+    coarse_tolerance : pixels; the coarse phase hands a match to the whole template when its step
+        moves the patch corners by less than this (``max_iterations`` applies to each phase)
     """
 
     patch_size: int = 15
@@ -97,6 +106,8 @@ class LsmOptions:
     scale_range: tuple[float, float] = (0.25, 4.0)
     noise_model: Literal["interpolation", "white"] = "interpolation"
     block_size: int = 200
+    coarse_step: int = 2
+    coarse_tolerance: float = 0.05
 
     def __post_init__(self) -> None:
         if not isinstance(self.patch_size, (int, np.integer)) or self.patch_size < 5 or self.patch_size % 2 == 0:
@@ -116,6 +127,9 @@ class LsmOptions:
             raise ValueError(f"scale_range: expected lo < hi, got {self.scale_range!r}")
         if not isinstance(self.block_size, (int, np.integer)) or self.block_size < 1:
             raise ValueError(f"block_size: must be an integer >= 1, got {self.block_size!r}")
+        if not isinstance(self.coarse_step, (int, np.integer)) or self.coarse_step < 1:
+            raise ValueError(f"coarse_step: must be an integer >= 1, got {self.coarse_step!r}")
+        positive("coarse_tolerance", self.coarse_tolerance)
         if self.noise_model not in ("interpolation", "white"):
             raise ValueError(f"noise_model: must be 'interpolation' or 'white', got {self.noise_model!r}")
 
@@ -130,7 +144,8 @@ class LsmResult:
     """Per-match results of :func:`least_squares_match` (N matches).
 
     ``x2``, ``A``, ``gain``, ``offset`` are the last iterate (meaningless where ``converged`` is
-    False); ``ccc``, ``cov``, ``sigma``, ``noise`` are NaN where not converged.
+    False); ``ccc`` is NaN where not converged, ``cov``, ``sigma``, ``noise`` also where
+    ``ccc < ccc_min`` (such a match fails; its statistics are not computed).
 
     Attributes
     ----------
@@ -369,6 +384,17 @@ def _template(image1: np.ndarray, x1: np.ndarray, radius: int) -> tuple[np.ndarr
     return image1[px[:, 1], px[:, 0]], px - x1[:, :, None], inside
 
 
+def _coarse_samples(options: LsmOptions) -> np.ndarray | None:
+    """Indices of the coarse phase's template pixels (every ``coarse_step``-th row and column through
+    the centre), or None without a coarse phase (``coarse_step`` 1, or fewer than 7 x 7 pixels)."""
+    r, step = options.radius, options.coarse_step
+    u = np.arange(-r, r + 1)
+    keep = u % step == 0
+    if step == 1 or keep.sum() < 7:
+        return None
+    return np.flatnonzero(np.outer(keep, keep).ravel())
+
+
 def _weights(options: LsmOptions) -> np.ndarray:
     """(n,) template weights (ones, or the Gaussian window)."""
     r = options.radius
@@ -492,6 +518,17 @@ def _covariance(Jt: np.ndarray, N: np.ndarray, d: np.ndarray, wts: np.ndarray, r
     return var[:, None, None] * cov, np.sqrt(var)
 
 
+def _positive_definite(N: np.ndarray) -> np.ndarray:
+    """(K,) the symmetric (K, 8, 8) matrices are numerically positive definite: a batched Cholesky
+    factorization succeeds (the common case, one LAPACK call), else :func:`_well_conditioned` decides
+    per matrix. Enough for a step; the covariance asks for :func:`_well_conditioned` itself."""
+    try:
+        np.linalg.cholesky(N)
+    except np.linalg.LinAlgError:
+        return _well_conditioned(N)
+    return np.ones(len(N), dtype=bool)
+
+
 def _well_conditioned(N: np.ndarray, limit: float = 1e-12) -> np.ndarray:
     """(K,) the symmetric (K, 8, 8) matrices have ``lambda_min / lambda_max > limit`` after Jacobi
     scaling (so they are positive definite)."""
@@ -554,31 +591,37 @@ def _sample(coeffs2: np.ndarray, x2: np.ndarray, A: np.ndarray, d: np.ndarray):
     return taps, values.reshape(k, n), grad, inside.reshape(k, n).all(axis=1)
 
 
-def _iterate(state: _State, active: np.ndarray, it: int, coeffs2: np.ndarray, template: np.ndarray,
-             d_all: np.ndarray, x2_start: np.ndarray, wts: np.ndarray, opt: LsmOptions,
-             sample: tuple | None = None) -> np.ndarray:
-    """One Gauss-Newton step of the matches ``active`` (indices); finalizes the converged ones in
-    ``state`` and returns the indices still active. ``sample``: :func:`_sample` at the current iterate
-    when already known."""
+def _iterate(state: _State, active: np.ndarray, coeffs2: np.ndarray, template: np.ndarray,
+             d_all: np.ndarray, x2_start: np.ndarray, wts: np.ndarray, opt: LsmOptions, sample: tuple | None,
+             final: bool, tolerance: float) -> tuple[np.ndarray, np.ndarray]:
+    """One Gauss-Newton step of the matches ``active`` (indices into the N matches).
+
+    ``template, d_all`` hold the template pixels iterated on ((N, n), (N, 2, n)), ``wts`` their
+    weights (n,); ``sample``: :func:`_sample` at the current iterate when already known. A match
+    whose step moves the patch corners by less than ``tolerance`` is done; on the ``final`` phase
+    its statistics are computed from this evaluation into ``state`` and, under
+    ``noise_model="interpolation"``, one Newton step with the same normal matrix carries it from
+    the minimum of the plain cost to that of the bias-corrected cost (module docstring): the
+    correction is a fraction of the shift's standard deviation, so one step is enough, and the
+    iteration itself runs on the plain cost, whose Gauss-Newton steps converge without the
+    correction's periodic term. Returns the indices still active and those done.
+    """
     d, gain = d_all[active], state.gain[active]
     if sample is None:
         sample = _sample(coeffs2, state.x2[active], state.A[active], d)
     taps, values, grad, inside = sample
-    Jt = _jacobian(grad, values, d, gain)
     r = template[active] - (gain[:, None] * values + state.offset[active, None])
+    Jt = _jacobian(grad, values, d, gain)
     JtW = Jt if opt.gaussian_sigma is None else Jt * wts  # unit weights: skip the product
     N = JtW @ Jt.transpose(0, 2, 1)
     rhs = (JtW @ r[..., None])[..., 0]
-    if opt.noise_model == "interpolation":  # gradient of the noise-corrected cost, see the module docstring
-        k2, dk2 = _noise_factors(taps, r.shape)
-        rhs += 0.5 * _noise_variance(r, k2, gain)[:, None] * _noise_gradient(k2, dk2, d, gain, wts)
-    cond_ok = _well_conditioned(N)
+    cond_ok = _positive_definite(N)
     step = np.linalg.solve(np.where(cond_ok[:, None, None], N, np.eye(N_PARAMS)), rhs[..., None])[..., 0]
     state.x2[active] += step[:, :2]
     state.A[active] += step[:, 2:6].reshape(-1, 2, 2)
     state.gain[active] += step[:, 6]
     state.offset[active] += step[:, 7]
-    state.iterations[active] = it + 1
+    state.iterations[active] += 1
 
     lo, hi = opt.scale_range
     max_shift = float(opt.radius) if opt.max_shift is None else opt.max_shift
@@ -587,14 +630,27 @@ def _iterate(state: _State, active: np.ndarray, it: int, coeffs2: np.ndarray, te
            | (np.linalg.norm(state.x2[active] - x2_start[active], axis=1) > max_shift)
            | (np.linalg.det(state.A[active]) <= 0) | (sv[:, 0] > hi) | (sv[:, 1] < lo))
     moved = np.linalg.norm(step[:, :2], axis=1) + opt.radius * np.linalg.norm(step[:, 2:6], axis=1)
-    done = ~bad & (moved < opt.tolerance)
-    if done.any():  # the step was below the tolerance: the statistics of this evaluation are final
+    done = ~bad & (moved < tolerance)
+    if final and done.any():  # the step was below the tolerance: the statistics of this evaluation are final
         idx = active[done]
         state.converged[idx] = True
-        state.cov[idx], state.noise[idx] = _covariance(Jt[done], N[done], d[done], wts, r[done],
-                                                       taps.rows(done, len(wts)), gain[done], opt.noise_model)
         state.ccc[idx] = _pearson(template[idx], values[done])
-    return active[~bad & ~done]
+        fit = state.ccc[idx] >= opt.ccc_min  # the others fail: their covariance is not needed
+        if fit.any():
+            sel, idx = np.flatnonzero(done)[fit], idx[fit]
+            Jt, N, taps, rs, gs, ds = Jt[sel], N[sel], taps.rows(done, len(wts)).rows(fit, len(wts)), r[sel], gain[sel], d[sel]
+            if opt.noise_model == "interpolation":  # one Newton step from the plain to the noise-corrected cost
+                k2, dk2 = _noise_factors(taps, rs.shape)
+                g = 0.5 * _noise_variance(rs, k2, gs)[:, None] * _noise_gradient(k2, dk2, ds, gs, wts)
+                ok = _well_conditioned(N)
+                corr = np.linalg.solve(np.where(ok[:, None, None], N, np.eye(N_PARAMS)), g[..., None])[..., 0]
+                corr[~ok] = 0.0
+                state.x2[idx] += corr[:, :2]
+                state.A[idx] += corr[:, 2:6].reshape(-1, 2, 2)
+                state.gain[idx] += corr[:, 6]
+                state.offset[idx] += corr[:, 7]
+            state.cov[idx], state.noise[idx] = _covariance(Jt, N, ds, wts, rs, taps, gs, opt.noise_model)
+    return active[~bad & ~done], active[done]
 
 
 def least_squares_match(image1: np.ndarray, image2: np.ndarray | SplineImage, x1: np.ndarray, x2: np.ndarray,
@@ -615,7 +671,8 @@ def least_squares_match(image1: np.ndarray, image2: np.ndarray | SplineImage, x1
     Returns
     -------
     :class:`LsmResult`. ``x2``, ``A``, ``gain``, ``offset`` are the last iterate (meaningless where
-    ``converged`` is False); ``ccc``, ``cov``, ``sigma``, ``noise`` are NaN where not converged.
+    ``converged`` is False); ``ccc`` is NaN where not converged, ``cov``, ``sigma``, ``noise`` also
+    where ``ccc < ccc_min``.
     """
     opt = options or LsmOptions()
     if not isinstance(opt, LsmOptions):
@@ -630,14 +687,26 @@ def least_squares_match(image1: np.ndarray, image2: np.ndarray | SplineImage, x1
     wts = _weights(opt)
     template, d_all, ok_template = _template(img1, p1, opt.radius)
     state = _initial_state(p2, _as_affines(A, len(p1)))
-    candidates = np.flatnonzero(ok_template)
-    block = max(1, min(opt.block_size, BLOCK_SAMPLES // len(wts)))
-    for start in range(0, len(candidates), block):  # blocks keep the arrays in cache
-        active, sample = _start_radiometry(state, candidates[start:start + block], coeffs2, template, d_all)
-        for it in range(opt.max_iterations):
-            if active.size == 0:
-                break
-            active = _iterate(state, active, it, coeffs2, template, d_all, p2, wts, opt, sample if it == 0 else None)
+    sub = _coarse_samples(opt)
+    phases = [] if sub is None else [((template[:, sub], d_all[:, :, sub], wts[sub]), False, opt.coarse_tolerance)]
+    phases.append(((template, d_all, wts), True, opt.tolerance))
+    todo = np.flatnonzero(ok_template)
+    for (tpl, dd, w), final, tol in phases:  # the coarse phase (if any) hands its converged matches on
+        block = max(1, min(opt.block_size, BLOCK_SAMPLES // len(w)))
+        ready = []
+        for start in range(0, len(todo), block):  # blocks keep the arrays in cache
+            idx = todo[start:start + block]
+            if final and sub is not None:  # from the coarse phase's iterate
+                active, sample = idx, None
+            else:
+                active, sample = _start_radiometry(state, idx, coeffs2, tpl, dd)
+            for it in range(opt.max_iterations):
+                if active.size == 0:
+                    break
+                active, done = _iterate(state, active, coeffs2, tpl, dd, p2, w, opt, sample if it == 0 else None,
+                                        final, tol)
+                ready.append(done)
+        todo = np.concatenate(ready) if ready else todo[:0]
 
     sigma = np.sqrt(np.maximum(_largest_eigenvalue(np.where(state.converged[:, None, None], state.cov, 0.0)), 0.0))
     sigma[~state.converged] = np.nan
