@@ -268,7 +268,7 @@ class _Taps:
 def _bspline_weights(t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Cubic B-spline weights of the taps at -1, 0, 1, 2 for fractions ``t : (M,)`` and d/dt: (4, M) each."""
     t2, s = t * t, 1.0 - t
-    w, dw = np.empty((4, len(t))), np.empty((4, len(t)))
+    w, dw = np.empty((4, len(t)), t.dtype), np.empty((4, len(t)), t.dtype)
     np.multiply(s, s, out=dw[0])
     np.multiply(dw[0], s, out=w[0])
     w[0] *= 1.0 / 6.0
@@ -291,16 +291,17 @@ def _bspline_weights(t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return w, dw
 
 
-def _taps(x: np.ndarray, y: np.ndarray, shape: tuple[int, int]) -> tuple[_Taps, np.ndarray]:
+def _taps(x: np.ndarray, y: np.ndarray, shape: tuple[int, int], dtype=np.float64) -> tuple[_Taps, np.ndarray]:
     """Taps of points ``(x, y) : (M,)`` in an image of ``shape`` (H, W) and the (M,) mask of points whose
-    4x4 neighbourhood lies inside (``1 <= x < W - 2``); outside points are clamped (their values are junk)."""
+    4x4 neighbourhood lies inside (``1 <= x < W - 2``); outside points are clamped (their values are junk).
+    The weights are in ``dtype`` (that of the coefficients they multiply), the fractions in float64."""
     h, w = shape
     fx, fy = np.floor(x), np.floor(y)
     inside = (fx >= 1) & (fx <= w - 3) & (fy >= 1) & (fy <= h - 3)
     fx, fy = np.clip(fx, 1, w - 3), np.clip(fy, 1, h - 3)
     tx, ty = np.clip(x - fx, 0.0, 1.0), np.clip(y - fy, 0.0, 1.0)
-    wx, dwx = _bspline_weights(tx)
-    wy, dwy = _bspline_weights(ty)
+    wx, dwx = _bspline_weights(tx.astype(dtype, copy=False))  # in the dtype of the coefficients
+    wy, dwy = _bspline_weights(ty.astype(dtype, copy=False))
     return _Taps(fx.astype(np.int32) - 1, fy.astype(np.int32) - 1, tx, ty, wx, wy, dwx, dwy), inside
 
 
@@ -585,7 +586,7 @@ def _sample(coeffs2: np.ndarray, x2: np.ndarray, A: np.ndarray, d: np.ndarray):
     values (K, n), gradients (K, 2, n), inside (K,)."""
     k, _, n = d.shape
     pos = x2[:, :, None] + A @ d
-    taps, inside = _taps(pos[:, 0].ravel(), pos[:, 1].ravel(), coeffs2.shape)
+    taps, inside = _taps(pos[:, 0].ravel(), pos[:, 1].ravel(), coeffs2.shape, coeffs2.dtype)
     values, gx, gy = _gather(coeffs2, taps)
     grad = np.stack([gx.reshape(k, n), gy.reshape(k, n)], axis=1)
     return taps, values.reshape(k, n), grad, inside.reshape(k, n).all(axis=1)
@@ -682,6 +683,9 @@ def least_squares_match(image1: np.ndarray, image2: np.ndarray | SplineImage, x1
         coeffs2 = image2.coefficients
     else:
         coeffs2 = _prefilter(_as_image("image2", image2))
+    # samples in single precision: twice the speed of the gathers, errors ~1e-7 grey levels against
+    # noise of ~1e-2 (positions, residuals and normal equations stay in double precision)
+    coeffs2 = coeffs2.astype(np.float32)
     p1, p2 = as_points("x1", x1), as_points("x2", x2)
     same_length(("x1", "x2"), p1, p2)
     wts = _weights(opt)
