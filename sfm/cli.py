@@ -10,6 +10,10 @@ Subcommands
 ``sfm evaluate MODEL_DIR GT_DIR [--per-image]``
     Registered images, camera-centre and rotation errors after a robust similarity alignment,
     mean reprojection error: one JSON line.
+``sfm compare IMAGES_DIR -o OUT_DIR [--camera CAMERAS_TXT] [--gt GT_DIR] [--ours OUR_OUT_DIR] [--colmap COLMAP_MODEL_DIR]``
+    Ours against COLMAP (run on the same images unless given) and the ground truth
+    (:mod:`sfm.compare`): ``OUT_DIR/report.html``, ``report.md``, ``comparison.json``; exit code 1
+    when the report says something is missing.
 
 Bad input ends with a one-line message naming the file and the problem on stderr and exit
 code 2, never a traceback.
@@ -150,6 +154,27 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
     return 0 if models else 1
 
 
+def cmd_compare(args: argparse.Namespace) -> int:
+    from sfm.colmap_reference import ColmapOptions
+    from sfm.compare import CompareOptions, compare
+
+    try:
+        options = CompareOptions(workers=args.workers, seed=args.seed, progress=not args.quiet,
+                                 colmap=ColmapOptions(exhaustive_max_images=args.exhaustive_max_images, seed=args.seed))
+    except ValueError as exc:
+        raise InputError(f"option {exc}") from None
+    result = compare(args.images, args.out, args.camera, args.gt, args.ours, args.colmap, options)
+    data = result.data
+    systems = data["systems"]
+    summary = {"out": str(args.out), "report": str(result.files["html"]), "complete": data["complete"],
+               "missing": data["missing"],
+               "registered": {k: systems[k].get("registered", 0) for k in systems},
+               "pos_err_median": {k: (systems[k].get("vs_gt") or {}).get("pos_err_median") for k in systems},
+               "ours_vs_colmap_pos_diff_median": data["ours_vs_colmap"].get("pos_diff_median")}
+    print(json.dumps(summary))
+    return 0 if result.complete else 1
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="sfm", description="Photogrammetric structure from motion after H. Mayer.")
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
@@ -174,6 +199,19 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("gt", type=Path, help="reference COLMAP model folder; images are matched by file name")
     ev.add_argument("--per-image", action="store_true", help="also print the errors of every image")
     ev.set_defaults(func=cmd_evaluate)
+    cp = sub.add_parser("compare", help="report of ours against COLMAP and the ground truth (HTML, Markdown, JSON)")
+    cp.add_argument("images", type=Path, help="folder of images, ordered by file name")
+    cp.add_argument("-o", "--out", type=Path, required=True, help="output folder of the report")
+    cp.add_argument("--camera", type=Path, help="COLMAP cameras.txt with the known intrinsics (held fixed by both)")
+    cp.add_argument("--gt", type=Path, help="ground-truth COLMAP model folder; images are matched by file name")
+    cp.add_argument("--ours", type=Path, help="output folder of sfm reconstruct (or a COLMAP model folder); default: run it")
+    cp.add_argument("--colmap", type=Path, help="COLMAP model folder (or a colmap run's folder); default: run COLMAP")
+    cp.add_argument("--exhaustive-max-images", type=int, default=100,
+                    help="COLMAP run: exhaustive matching up to this many images, sequential above (default 100)")
+    cp.add_argument("--workers", type=int, default=1, help="processes of our reconstruction (default 1)")
+    cp.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    cp.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
+    cp.set_defaults(func=cmd_compare)
     return parser
 
 

@@ -410,33 +410,20 @@ def pose_errors_deg(estimate: Rigid3 | None, truth: Rigid3) -> tuple[float, floa
 
 
 def colmap_reconstruct(images: Path, camera: Camera, folder: Path) -> tuple[list, float]:
-    """COLMAP (pycolmap) on ``images`` with the known intrinsics held fixed.
+    """COLMAP (pycolmap) on ``images`` with the known intrinsics held fixed, into ``folder`` (emptied first).
 
-    ``extract_features`` (SIFT, one shared camera with ``camera``'s parameters), ``match_exhaustive``,
-    ``incremental_mapping`` with focal length, principal point and distortion fixed, seed 0, into
-    ``folder`` (emptied first). Returns all its models and the wall time.
+    Delegates to :func:`sfm.colmap_reference.colmap_reconstruct` with its default options (SIFT,
+    exhaustive matching up to 100 images, sequential above, incremental mapping, seed 0; COLMAP's
+    log in ``folder/colmap.log``; ``folder/colmap_run.json`` records the options and the timings
+    per stage, which ``sfm compare --colmap folder`` reads). Returns all its models, most
+    registered images first, and the wall time (empty list when COLMAP made no model).
     """
     import shutil
-    import time
 
-    import pycolmap
+    from sfm.colmap_reference import colmap_reconstruct as run_colmap
 
-    cam = camera.to_pycolmap()
     shutil.rmtree(folder, ignore_errors=True)
-    folder.mkdir(parents=True)
-    database = folder / "database.db"
-    t0 = time.perf_counter()
-    reader = pycolmap.ImageReaderOptions()
-    reader.camera_model = cam.model.name
-    reader.camera_params = ",".join(repr(float(p)) for p in cam.params)
-    pycolmap.extract_features(database, images, camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader)
-    pycolmap.match_exhaustive(database)
-    options = pycolmap.IncrementalPipelineOptions()
-    options.ba_refine_focal_length = False
-    options.ba_refine_principal_point = False
-    options.ba_refine_extra_params = False
-    options.mapper.abs_pose_refine_focal_length = False
-    options.mapper.abs_pose_refine_extra_params = False
-    options.random_seed = 0  # COLMAP's threads still make reruns differ slightly
-    maps = pycolmap.incremental_mapping(database, images, folder / "sparse", options)
-    return list(maps.values()), time.perf_counter() - t0
+    run = run_colmap(images, folder, camera)
+    if not run.success:
+        log(f"COLMAP on {images}: {run.message}")
+    return run.models, run.timings["total"]
