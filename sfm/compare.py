@@ -71,7 +71,7 @@ from pathlib import Path
 import numpy as np
 
 from sfm.colmap_reference import RUN_RECORD, ColmapOptions, colmap_reconstruct, output_to
-from sfm.evaluation import Similarity, _rotation_from_cameras, align_centers, evaluate_reconstruction, poses_of
+from sfm.evaluation import Similarity, align_poses, evaluate_reconstruction, poses_of
 from sfm.geometry.rigid import Rigid3, rotation_angle_deg
 from sfm.inputs import InputError, list_images, prepare_output_folder, read_known_cameras
 from sfm.outputs import write_report
@@ -406,12 +406,7 @@ def similarity_of(model_poses: dict[str, Rigid3], ref_poses: dict[str, Rigid3], 
 
     Returns the similarity, the common image names (sorted) and the inlier mask of the centres.
     """
-    names = sorted(set(model_poses) & set(ref_poses))
-    src = np.array([model_poses[k].center for k in names])
-    dst = np.array([ref_poses[k].center for k in names])
-    sim, inliers = align_centers(src, dst, rng)
-    sim = _rotation_from_cameras(sim, [model_poses[k] for k in names], [ref_poses[k] for k in names], src, dst, inliers)
-    return sim, names, inliers
+    return align_poses(model_poses, ref_poses, rng)
 
 
 def _sim_json(scale: float, R: np.ndarray, t: np.ndarray) -> dict:

@@ -126,11 +126,13 @@ def _rotation_from_cameras(sim: Similarity, model: list[Rigid3], reference: list
     return Similarity(scale, R, dst[idx].mean(axis=0) - scale * R @ src[idx].mean(axis=0))
 
 
-def evaluate_poses(model: dict[str, Rigid3], reference: dict[str, Rigid3], rng=0) -> dict:
-    """Errors of the camera poses ``model`` (name -> cam_from_world) against ``reference``.
+def align_poses(model: dict[str, Rigid3], reference: dict[str, Rigid3],
+                rng=0) -> tuple[Similarity, list[str], np.ndarray]:
+    """The similarity ``reference_from_model`` that :func:`evaluate_poses` applies: robust (LMedS)
+    on the camera centres of the common images (:func:`align_centers`), the rotation then from the
+    inlier cameras' rotations and scale and shift from their centres.
 
-    Returns a JSON-ready dict: common images, alignment, camera-centre errors (reference
-    units) and rotation errors (degrees) after the robust similarity alignment.
+    Returns the similarity, the common image names (sorted) and the (N,) inlier mask of the centres.
     """
     names = sorted(set(model) & set(reference))
     if len(names) < 3:
@@ -139,6 +141,18 @@ def evaluate_poses(model: dict[str, Rigid3], reference: dict[str, Rigid3], rng=0
     dst = np.array([reference[k].center for k in names])
     sim, inliers = align_centers(src, dst, rng)
     sim = _rotation_from_cameras(sim, [model[k] for k in names], [reference[k] for k in names], src, dst, inliers)
+    return sim, names, inliers
+
+
+def evaluate_poses(model: dict[str, Rigid3], reference: dict[str, Rigid3], rng=0) -> dict:
+    """Errors of the camera poses ``model`` (name -> cam_from_world) against ``reference``.
+
+    Returns a JSON-ready dict: common images, alignment, camera-centre errors (reference
+    units) and rotation errors (degrees) after the robust similarity alignment.
+    """
+    sim, names, inliers = align_poses(model, reference, rng)
+    src = np.array([model[k].center for k in names])
+    dst = np.array([reference[k].center for k in names])
     pos = np.linalg.norm(sim.apply(src) - dst, axis=1)
     rot = np.array([rotation_angle_deg(sim.transform_pose(model[k]).rotation, reference[k].rotation) for k in names])
     return {
