@@ -478,26 +478,35 @@ def _noise_gradient(k2: np.ndarray, dk2: np.ndarray, d: np.ndarray, gain: np.nda
     return np.concatenate([g2 * wg.sum(2), g2 * dA, dgain[:, None], np.zeros((len(gain), 1))], axis=1)
 
 
-def _transposed_interpolation(taps: _Taps, b: np.ndarray) -> np.ndarray:
-    """``K^T b`` for each match, ``K = B P^-1`` the spline interpolation (B-spline taps ``B`` after the
-    prefilter ``P^-1``) applied to ``b : (K, 2, n)``: (K, 2, L*L) sums on a local pixel window of image 2."""
+#: autocorrelation ``r[l] = sum_m h[m] h[m + l]`` of the truncated prefilter, lags -24..24
+_PREFILTER_AUTOCORRELATION = np.correlate(PREFILTER, PREFILTER, mode="full")
+
+
+def _interpolation_gram(taps: _Taps, b: np.ndarray) -> np.ndarray:
+    """``(K^T b)^T (K^T b)`` for each match: (K, c, c), ``K = B P^-1`` the spline interpolation
+    (B-spline taps ``B`` after the prefilter ``P^-1``, symmetric) applied to ``b : (K, c, n)``.
+
+    ``B^T b`` lives on a local window of image 2 (side ``L``); ``P^-T P^-1`` is the separable
+    Toeplitz matrix of the prefilter's autocorrelation, of which only its ``L x L`` block acts on
+    the window, so the Gram matrix is ``sum(g_a * (T g_b T))`` with ``g = B^T b`` and ``T`` that block:
+    two ``L^3`` products per column."""
     k, c, n = b.shape
     ix, iy = taps.ix.reshape(k, n), taps.iy.reshape(k, n)
     ox, oy = ix.min(axis=1, keepdims=True), iy.min(axis=1, keepdims=True)
     side = int(max((ix - ox).max(), (iy - oy).max())) + 4
     base = (np.arange(k)[:, None] * side * side + (iy - oy) * side + (ix - ox)).reshape(-1)  # (K*n,)
     keys = ((np.arange(4)[:, None] * side + np.arange(4)[None, :]).reshape(16, 1) + base[None, :]).ravel()
-    w = (taps.wy[:, None, :] * taps.wx[None, :, :]).reshape(16, k * n)  # [row * 4 + col, m]
-    m = len(PREFILTER)
-    q = np.arange(side)
-    toeplitz = np.zeros((side + m - 1, side))  # the prefilter as a matrix, zero outside the window
-    toeplitz[q[None, :] + np.arange(m)[:, None], q[None, :]] = PREFILTER[:, None]
-    out = np.empty((k, c, (side + m - 1) ** 2))
+    w = (taps.wy[:, None, :] * taps.wx[None, :, :]).reshape(16, k * n).astype(np.float64)  # [row * 4 + col, m]
+    half = len(_PREFILTER_AUTOCORRELATION) // 2
+    lag = np.arange(side)
+    lags = np.abs(lag[:, None] - lag[None, :])
+    T = np.where(lags <= half, _PREFILTER_AUTOCORRELATION[half + np.minimum(lags, half)], 0.0)
+    g = np.empty((k, c, side, side))
     for col in range(c):
         contrib = (w * b[:, col].reshape(1, -1)).ravel()
-        bt = np.bincount(keys, weights=contrib, minlength=k * side * side).reshape(k, side, side)  # B^T b
-        out[:, col] = (toeplitz @ bt @ toeplitz.T).reshape(k, -1)  # P^-T B^T b (P symmetric)
-    return out
+        g[:, col] = np.bincount(keys, weights=contrib, minlength=k * side * side).reshape(k, side, side)  # B^T b
+    tg = (T @ g @ T).reshape(k, c, -1)
+    return g.reshape(k, c, -1) @ tg.transpose(0, 2, 1)
 
 
 def _covariance(Jt: np.ndarray, N: np.ndarray, d: np.ndarray, wts: np.ndarray, r: np.ndarray, taps: _Taps,
@@ -514,8 +523,7 @@ def _covariance(Jt: np.ndarray, N: np.ndarray, d: np.ndarray, wts: np.ndarray, r
     N0 = N - var[:, None, None] * _gradient_noise_normal(taps, d, gain, wts)
     Ninv = np.linalg.inv(np.where(_well_conditioned(N0)[:, None, None], N0, N))
     b = (Ninv[:, :2, :] @ Jt) * wts  # (K, 2, n): dx2 = b r
-    kb = _transposed_interpolation(taps, b)
-    cov = b @ b.transpose(0, 2, 1) + (gain * gain)[:, None, None] * (kb @ kb.transpose(0, 2, 1))
+    cov = b @ b.transpose(0, 2, 1) + (gain * gain)[:, None, None] * _interpolation_gram(taps, b)
     return var[:, None, None] * cov, np.sqrt(var)
 
 

@@ -151,7 +151,7 @@ def test_noise_cost_gradient_against_central_differences():
         np.testing.assert_allclose(grad[:, k], fd, rtol=1e-5, atol=1e-6)
 
 
-def test_transposed_interpolation_equals_explicit_matrix():
+def test_interpolation_gram_equals_explicit_matrix():
     """|K^T b|^2 from the local accumulation equals b^T K K^T b with K built from impulse images."""
     rng = np.random.default_rng(5)
     shape = (50, 50)
@@ -164,8 +164,7 @@ def test_transposed_interpolation_equals_explicit_matrix():
         impulse.flat[j] = 1.0
         K[:, j] = lsm._sample(lsm.spline_coefficients(impulse), x2, A, d)[1][0]
     b = rng.standard_normal((1, 2, 30))
-    kb = lsm._transposed_interpolation(taps, b)[0]
-    np.testing.assert_allclose(kb @ kb.T, b[0] @ K @ K.T @ b[0].T, rtol=1e-6)
+    np.testing.assert_allclose(lsm._interpolation_gram(taps, b)[0], b[0] @ K @ K.T @ b[0].T, rtol=1e-6)
 
 
 def test_gradient_noise_normal_against_monte_carlo():
