@@ -12,10 +12,14 @@ The stages, each timed and recorded in the report:
 4. **Orientation** (:func:`sfm.orientation.orient_sequence`): calibrated triplets, hierarchical
    linking over two common images, a robust bundle adjustment after each link; a link that fails
    leaves separate models.
-5. **Final bundle adjustment** of every model, robust with outlier removal and a last round of
+5. **Densification** (:func:`sfm.orientation.densify.densify_block`): every model's points
+   rebuilt from all correspondences of the pairs among its images (tracks over any number of
+   pairs and triplets, one physical point per track, triangulated and checked with the poses
+   held fixed), so that points seen in two images only are kept too.
+6. **Final bundle adjustment** of every model, robust with outlier removal and a last round of
    least squares, intrinsics refined unless they were given, with sigma_0 and the covariances
    of poses and points.
-6. **Outputs** (:mod:`sfm.outputs`): ``sparse/0``, ``sparse/1``, ... (COLMAP binary, largest
+7. **Outputs** (:mod:`sfm.outputs`): ``sparse/0``, ``sparse/1``, ... (COLMAP binary, largest
    model first), ``points.ply`` (the points of all models, coloured), ``report.json`` and
    ``reconstruct.log``; each file appears complete or not at all.
 
@@ -46,6 +50,7 @@ from sfm.inputs import InputError, check_camera_fits, initial_camera, list_image
 from sfm.io_utils import atomic_path
 from sfm.orientation import Block, SequenceOptions, from_pair_matches, orient_sequence
 from sfm.orientation.block import block_problem
+from sfm.orientation.densify import DensifyOptions, densify_block
 from sfm.outputs import point_colors, write_colmap_model, write_ply, write_report
 from sfm.validation import at_least
 
@@ -61,7 +66,8 @@ class ReconstructOptions:
     workers : processes for the independent work (1: serially)
     seed : base seed of every random choice
     neighbours : each image is matched with the next this many images (Mayer's triplets need 2)
-    features, pairs, sequence : options of the stages (:mod:`matching.pairs`, :mod:`sfm.orientation`)
+    features, pairs, sequence, densify : options of the stages (:mod:`matching.pairs`,
+        :mod:`sfm.orientation`, :mod:`sfm.orientation.densify`)
     final_loss, final_loss_scale : robust loss of the final bundle adjustment (scale in units of
         the observations' standard deviations)
     final_outlier_threshold : observations beyond this many robust standard deviations are removed
@@ -75,6 +81,7 @@ class ReconstructOptions:
     features: FeatureOptions = field(default_factory=FeatureOptions)
     pairs: PairOptions = field(default_factory=PairOptions)
     sequence: SequenceOptions = field(default_factory=SequenceOptions)
+    densify: DensifyOptions = field(default_factory=DensifyOptions)
     final_loss: str = "cauchy"
     final_loss_scale: float = 2.0
     final_outlier_threshold: float = 4.0
@@ -85,6 +92,9 @@ class ReconstructOptions:
         at_least("workers", self.workers, 1)
         at_least("neighbours", self.neighbours, 1)
         at_least("final_outlier_threshold", self.final_outlier_threshold, 0.0)
+        for name, kind in (("sequence", SequenceOptions), ("densify", DensifyOptions)):
+            if not isinstance(getattr(self, name), kind):
+                raise ValueError(f"{name}: expected {kind.__name__}, got {type(getattr(self, name)).__name__}")
         BundleOptions(loss=self.final_loss, loss_scale=self.final_loss_scale)
 
 
@@ -252,11 +262,19 @@ def reconstruct(images_dir: str | Path, out_dir: str | Path, camera_file: str | 
                                                       **({"reason": m.report["reason"]} if "reason" in m.report else {})}
                            for (i, j), m in matches.items()}
         with _Stage(report, "orientation") as st:
-            sequence = orient_sequence(from_pair_matches(matches, cameras), options.sequence, pool)
+            sequence_matches = from_pair_matches(matches, cameras)
+            sequence = orient_sequence(sequence_matches, options.sequence, pool)
             st.update(sequence.report)
+        with _Stage(report, "densify") as st:
+            blocks = []
+            st["models"] = []
+            for block in sorted(sequence.blocks, key=lambda b: -b.n_images):
+                dense, rep = densify_block(block, sequence_matches, options.densify)
+                blocks.append(dense)
+                st["models"].append({"images": [names[int(v)] for v in block.images], **rep})
         with _Stage(report, "final_adjustment") as st:
             finals = []
-            for block in sorted(sequence.blocks, key=lambda b: -b.n_images):
+            for block in blocks:
                 problem, rep = final_adjustment(block, cam_report["refined"], options)
                 colors = point_colors(problem, [images[int(v)].color for v in block.images])
                 finals.append((block, problem, colors, rep))

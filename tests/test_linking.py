@@ -14,6 +14,7 @@ from sfm.geometry.two_view import TwoViewOptions
 from sfm.orientation import (
     AdjustOptions,
     Block,
+    Keypoints,
     LinkOptions,
     PairCorrespondences,
     SequenceMatches,
@@ -140,6 +141,40 @@ def test_a_broken_triplet_splits_the_sequence_into_two_blocks_and_says_why():
     for block in result.blocks:
         rot, centre, _ = aligned_errors(block, scene)
         assert rot.max() < 0.2 and centre.max() < 0.01
+
+
+def test_a_failed_link_leaves_separate_models_and_says_why():
+    scene = sequence_scene(2, 8, 800)
+    matches = sequence_from_scene(scene)
+    # images 3 and 4 get each keypoint twice; the pairs of images up to 2 use the first copy, the
+    # pairs among 3, 4, 5, 6 the second: the triplets (2, 3, 4) and (3, 4, 5) then share two
+    # images but no point, so their link fails while both are oriented
+    keypoints = list(matches.keypoints)
+    size = {v: len(keypoints[v]) for v in (3, 4)}
+    for v in (3, 4):
+        keypoints[v] = Keypoints(np.vstack([keypoints[v].xy, keypoints[v].xy]))
+    pairs = {}
+    for (i, j), pair in matches.pairs.items():
+        k_i, k_j = pair.k_i, pair.k_j
+        if i in (3, 4):
+            k_i = k_i + size[i]
+            if j in (3, 4):
+                k_j = k_j + size[j]
+        pairs[(i, j)] = PairCorrespondences(i, j, k_i, k_j, pair.x_i, pair.x_j)
+    result = orient_sequence(SequenceMatches(matches.cameras, tuple(keypoints), pairs), OPTIONS)
+    assert all(m["success"] for m in result.report["models"])
+    failed = [link for link in result.report["links"] if not link["success"]]
+    assert [(f["images_a"], f["images_b"]) for f in failed] == [([2, 3, 4], [3, 4, 5])]
+    assert failed[0]["reason"] == "too few common points: 0, need 10"
+    # the sequence goes on as two models, each linked as far as it can be
+    assert [b.images.tolist() for b in result.blocks] == [[0, 1, 2, 3, 4], [3, 4, 5, 6, 7]]
+    assert result.report["boundaries"] == [{"images_a": [0, 1, 2, 3, 4], "images_b": [3, 4, 5, 6, 7],
+                                            "reason": "link failed: too few common points: 0, need 10"}]
+    assert result.report["unoriented_images"] == []
+    for block in result.blocks:
+        rot, centre, _ = aligned_errors(block, scene)
+        assert rot.max() < 0.2 and centre.max() < 0.01
+    assert json.loads(json.dumps(result.report)) == result.report
 
 
 def test_a_two_image_sequence_gives_the_pair_model():

@@ -45,7 +45,12 @@ def test_sample_is_reconstructed_accurately(four_image_run):
     report = json.loads((out / "report.json").read_text())
     model = report["stages"]["final_adjustment"]["models"][0]
     assert 0.01 < model["sigma0"] < 1.0 and report["not_oriented"] == {}
-    assert set(report["stages"]) >= {"load", "features", "pairs", "orientation", "final_adjustment", "outputs"}
+    assert set(report["stages"]) >= {"load", "features", "pairs", "orientation", "densify", "final_adjustment",
+                                     "outputs"}
+    # points seen in two images are kept as well: more than twice the points of the linked triplets
+    dense = report["stages"]["densify"]["models"][0]
+    assert int(dense["points_by_track_length"]["2"]) > 0.3 * dense["points"]
+    assert res["points3D"] > 2 * dense["points_before"]
 
 
 def test_same_seed_same_model_for_any_workers(tmp_path):
@@ -107,3 +112,36 @@ def test_camera_file_that_does_not_fit(tmp_path, capsys):
     (tmp_path / "file").write_text("x")
     code, err = _run(capsys, images, "-o", tmp_path / "file" / "out", "--camera", CAMERA)
     assert code == 2 and "output folder" in err
+
+
+def test_an_image_that_cannot_be_oriented_splits_the_sequence_and_is_listed(tmp_path):
+    """Six sample images at half size with a noise image in the middle: two models, the noise image listed."""
+    import cv2
+
+    from sfm.geometry.camera import Camera, read_cameras_txt, write_cameras_txt
+
+    folder = tmp_path / "images"
+    folder.mkdir()
+    names = ["0002.jpg", "0003.jpg", "0004.jpg", "0005.jpg", "0006.jpg", "0007.jpg"]
+    for n in names:
+        image = cv2.imread(str(FOUNTAIN_SAMPLE / "images" / n))
+        cv2.imwrite(str(folder / n), cv2.resize(image, (512, 342), interpolation=cv2.INTER_AREA))
+    rng = np.random.default_rng(0)
+    cv2.imwrite(str(folder / "0004_noise.jpg"), rng.integers(0, 256, (342, 512, 3), dtype=np.uint8))
+    half = read_cameras_txt(CAMERA)[1].scaled(0.5)
+    write_cameras_txt(tmp_path / "cameras.txt", {1: Camera(half.model, 512, 342, half.params, 1)})
+    out = tmp_path / "out"
+    assert main(["reconstruct", str(folder), "-o", str(out), "--camera", str(tmp_path / "cameras.txt"), "-q"]) == 0
+    report = json.loads((out / "report.json").read_text())
+    models = report["stages"]["final_adjustment"]["models"]
+    assert [m["images"] for m in models] == [["0002.jpg", "0003.jpg", "0004.jpg"], ["0005.jpg", "0006.jpg", "0007.jpg"]]
+    assert sorted(p.name for p in (out / "sparse").iterdir()) == ["0", "1"]
+    why = report["not_oriented"]["0004_noise.jpg"]
+    assert "pair 0004.jpg|0004_noise.jpg" in why and "triplet" in why
+    # the triplets that contain it fail with the reason, the sequence goes on
+    failed = [m for m in report["stages"]["orientation"]["models"] if not m["success"]]
+    assert len(failed) == 3 and all(m["reason"] for m in failed)
+    for k in (0, 1):
+        res = evaluate_reconstruction(pycolmap.Reconstruction(str(out / "sparse" / str(k))), GT)
+        assert res["registered"] == 3 and res["points3D"] > 100
+        assert 1e-5 < res["pos_err_median"] < 0.05

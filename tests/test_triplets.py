@@ -104,10 +104,13 @@ def test_relative_scale_matches_the_true_baseline_ratio(oriented):
         true_ratio = np.linalg.norm(truth[2].center)
         stats = model.report["baseline_ratio"]
         assert abs(model.baseline_ratio / true_ratio - 1.0) < 0.04
-        assert stats["median"] == model.baseline_ratio
-        # the spread of the per-point ratios follows the 1 px noise
-        assert 0.002 < stats["robust_relative_std"] < 0.05
-        assert stats["count"] >= OPTIONS.min_common_points
+        assert stats["estimate"] == model.baseline_ratio
+        # the standard error from the points' scatter (the pairs' pose errors come on top)
+        assert 1e-4 < stats["relative_std"] < 0.01
+        assert abs(stats["median"] / true_ratio - 1.0) < 0.04
+        # the angular noise of a ray: 1 px at a focal length of 1000 px, per coordinate
+        assert 5e-4 < stats["ray_noise_rad"] < 4e-3
+        assert stats["inliers"] >= OPTIONS.min_common_points and stats["inliers"] <= stats["usable"]
         # the bundle adjustment brings the ratio closer
         assert abs(model.report["baseline_ratio_adjusted"] / true_ratio - 1.0) < 0.01
 
@@ -133,15 +136,20 @@ def test_report_records_every_decision(oriented):
 # --------------------------------------------------------------------------- checks
 
 
-def shift_along_epipolar_lines(scene, a: int, c: int, ids: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """Observations of points ``ids`` in ``c`` moved 15 to 40 px along their true epipolar lines of ``a``."""
+def shift_along_epipolar_lines(scene, a: int, c: int, ids: np.ndarray, rng: np.random.Generator,
+                               steps_px: tuple[float, float] = (15.0, 40.0), xy: np.ndarray | None = None) -> np.ndarray:
+    """Observations of points ``ids`` in ``c`` moved ``steps_px`` along their true epipolar lines of ``a``.
+
+    ``xy (len(ids), V, 2)`` are the observations to use instead of the scene's.
+    """
     K = scene.camera.K
     F = np.linalg.inv(K).T @ essential_from_pose(scene.relative_pose(a, c)) @ np.linalg.inv(K)
-    lines = np.hstack([scene.observations[ids, a], np.ones((len(ids), 1))]) @ F.T
+    obs = scene.observations[ids] if xy is None else xy
+    lines = np.hstack([obs[:, a], np.ones((len(ids), 1))]) @ F.T
     direction = np.stack([lines[:, 1], -lines[:, 0]], axis=1)
     direction /= np.linalg.norm(direction, axis=1, keepdims=True)
-    step = rng.uniform(15.0, 40.0, len(ids)) * rng.choice([-1.0, 1.0], len(ids))
-    return scene.observations[ids, c] + step[:, None] * direction
+    step = rng.uniform(*steps_px, len(ids)) * rng.choice([-1.0, 1.0], len(ids))
+    return obs[:, c] + step[:, None] * direction
 
 
 def test_three_ray_check_rejects_matches_that_pass_both_epipolar_tests():
@@ -357,3 +365,62 @@ def test_one_to_one_drops_keypoints_matched_twice():
     k_i = np.array([0, 1, 1, 2, 3])
     k_j = np.array([5, 6, 7, 8, 8])
     assert one_to_one(k_i, k_j).tolist() == [True, False, False, False, False]
+
+
+# --------------------------------------------------------------------------- forward motion
+
+
+def forward_scene(seed: int, n_cameras: int = 4):
+    """Driving-like forward motion: points 15 to 80 baselines ahead, most seen under less than 1 deg."""
+    return make_scene(SceneOptions(n_cameras=n_cameras, n_points=400, layout="sequence", motion="forward",
+                                   noise_px=0.2, outlier_fraction=0.02, depth=(15.0, 80.0)), seed)
+
+
+def test_forward_motion_triplets_get_their_scale_from_small_angles():
+    for seed in range(2):
+        scene = forward_scene(seed)
+        for t in triplet_inputs(sequence_from_scene(scene)):
+            model = orient_triplet(t)
+            assert model.success, model.reason
+            stats = model.report["baseline_ratio"]
+            # the common points are seen under a third of a degree in the pair a-b ...
+            assert 0.2 < stats["angle_ab_median_deg"] < 0.6
+            assert stats["inliers"] > 200
+            truth = truth_in_gauge(scene, t.images)
+            true_ratio = np.linalg.norm(truth[2].center)
+            # ... and still give the scale to a few tenths of a percent
+            assert 1e-6 < abs(model.baseline_ratio / true_ratio - 1.0) < 0.006
+            for k in (1, 2):
+                assert 1e-5 < np.linalg.norm(model.block.poses[k].center - truth[k].center) < 0.01
+            # a gate of 1 deg in both pairs (the former rule) leaves too few points for the scale
+            gated = orient_triplet(t, TripletOptions(scale_min_angle_deg=1.0))
+            assert not gated.success and gated.reason.startswith("too few common points")
+
+
+def test_scale_estimate_rejects_wrong_ratios_and_weights_by_precision():
+    from sfm.orientation.triplets import estimate_scale
+
+    rng = np.random.default_rng(11)
+    scene = forward_scene(5, n_cameras=3)
+    ids = np.flatnonzero(scene.visible.all(axis=1))
+    truth = truth_in_gauge(scene, (0, 1, 2))
+    true_ratio = np.linalg.norm(truth[2].center)
+    xy = scene.observations_true[ids].copy()
+    xy += rng.normal(0.0, 0.1, xy.shape)
+    # a quarter of the points moved 3 to 10 px along their epipolar lines in c: wrong distances, no epipolar error
+    wrong = rng.choice(len(ids), len(ids) // 4, replace=False)
+    xy[wrong, 2] = shift_along_epipolar_lines(scene, 0, 2, ids[wrong], rng, (3.0, 10.0), xy[wrong])
+    xn = [scene.camera.cam_from_img(xy[:, v]) for v in range(3)]
+    b_from_a = Rigid3(truth[1].rotation, truth[1].translation)
+    c_dir = Rigid3(truth[2].rotation, truth[2].translation / np.linalg.norm(truth[2].translation))
+    est = estimate_scale(xn[0], xn[1], xn[2], b_from_a, c_dir, min_angle_deg=0.1)
+    assert abs(est.ratio / true_ratio - 1.0) < 0.002
+    good = np.ones(len(ids), bool)
+    good[wrong] = False
+    assert est.inlier[good & est.usable].mean() > 0.95
+    assert est.inlier[~good & est.usable].mean() < 0.3
+    # the unweighted median of all ratios is pulled by the wrong ones, the estimate is not
+    assert abs(est.report["estimate"] / true_ratio - 1.0) < abs(est.report["median"] / true_ratio - 1.0)
+    # its standard error follows the 0.1 px noise (focal length 1000 px)
+    assert 1e-5 < est.report["relative_std"] < 2e-3
+    assert 5e-5 < est.report["ray_noise_rad"] < 5e-4

@@ -3,27 +3,46 @@
 Usage::
 
     python tools/bench_reconstruct.py [--sets NAME ...] [--systems ours colmap] [--workers 2]
-                                      [--scaling] [--json-out FILE] [--work DIR]
+                                      [--scaling] [--scaling-systems ours colmap] [--reuse]
+                                      [--json-out FILE] [--work DIR] [--datasets DIR]
 
-For every set with a ``gt/`` folder under ``../shared/datasets`` it runs
+For every set with a ``gt/`` folder under ``../shared/datasets`` (or ``--datasets``) it runs
 
 - ``ours``: ``sfm.reconstruct.reconstruct`` on the full-resolution images with the set's
   ``cameras.txt`` (intrinsics held fixed), ``--workers`` processes;
-- ``colmap``: pycolmap 4.2 with the same images and intrinsics: ``extract_features`` (SIFT, one
-  shared PINHOLE/SIMPLE_RADIAL camera with the known parameters), ``match_exhaustive``,
-  ``incremental_mapping`` with focal length, principal point and distortion held fixed;
+- ``colmap``: pycolmap 4.2 with the same images and intrinsics
+  (:func:`sfm.colmap_reference.colmap_reconstruct` through ``bench_common``: SIFT, exhaustive
+  matching, incremental mapping with focal length, principal point and distortion held fixed);
 
 and prints one JSON line per set and system::
 
     {"set": ..., "system": "ours"|"colmap", "registered": n, "images": n, "pos_err_median": ...,
      "pos_err_max": ..., "rot_err_median_deg": ..., "mean_reproj_px": ..., "points3D": n,
-     "seconds": ..., "models": n}
+     "seconds": ..., "models": n, "output": ...}
 
 ``registered`` counts the ground-truth images in the largest model; errors are those of
 ``sfm.evaluation.evaluate_reconstruction`` (robust similarity alignment, reference units) on
 that model. ``seconds`` is the wall time of the whole run (reading images to writing the model).
-With ``--scaling`` it also prints, for the first 10, 25 and 51 frames of kitti_snippet1,
-``{"scaling": "kitti_snippet1", "frames": n, "seconds": ..., "seconds_per_image": ...}`` (ours).
+
+Outputs are kept. Everything goes under ``--work`` (default ``~/.cache/mayer-sfm/bench-reconstruct``,
+printed on stderr): ``<work>/<set>/ours/`` is the whole output folder of ``sfm reconstruct``
+(``sparse/0..``, ``points.ply``, ``report.json``), ``<work>/<set>/colmap/`` COLMAP's run folder
+(``sparse/<k>/``, ``colmap_run.json``, ``database.db``); ``output`` in each line is that folder.
+A later comparison reuses them without running anything again (the command is printed)::
+
+    sfm compare IMAGES -o OUT --camera CAMERAS_TXT --gt GT --ours <work>/<set>/ours --colmap <work>/<set>/colmap
+
+With ``--reuse`` a system whose output is already there (ours: ``report.json``; colmap:
+``colmap_run.json``) is not run again: its models are read back and ``seconds`` is the one
+recorded then.
+
+With ``--scaling`` it also runs the first 10, 25 and 51 frames of kitti_snippet1 (links to the
+images in ``<work>/kitti_snippet1_first<n>/images``; outputs beside them) with the systems of
+``--scaling-systems`` (default ours) and prints per run::
+
+    {"scaling": "kitti_snippet1", "system": ..., "frames": n, "seconds": ..., "seconds_per_image": ...,
+     "registered": n, "models": n, "pos_err_median": ..., "pos_err_max": ..., "rot_err_median_deg": ...,
+     "mean_reproj_px": ..., "points3D": n, "output": ...}
 """
 
 from __future__ import annotations
@@ -32,7 +51,6 @@ import argparse
 import json
 import shutil
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -44,6 +62,11 @@ from sfm.evaluation import evaluate_reconstruction  # noqa: E402
 from sfm.geometry.camera import read_cameras_txt  # noqa: E402
 
 SYSTEMS = ("ours", "colmap")
+#: Default folder of the kept outputs.
+DEFAULT_WORK = Path("~/.cache/mayer-sfm/bench-reconstruct").expanduser()
+#: The frame counts of the scaling runs on kitti_snippet1.
+SCALING_FRAMES = (10, 25, 51)
+SCALING_SET = "kitti_snippet1"
 
 
 def _summary(set_name: str, system: str, models: list, gt, seconds: float) -> dict:
@@ -64,81 +87,140 @@ def _summary(set_name: str, system: str, models: list, gt, seconds: float) -> di
     return row
 
 
-def run_ours(images: Path, camera_file: Path, work: Path, workers: int) -> tuple[list, float]:
+def _read_models(folders) -> list:
     import pycolmap
 
+    return [pycolmap.Reconstruction(str(p)) for p in folders if Path(p).is_dir()]
+
+
+def run_ours(images: Path, camera_file: Path, out: Path, workers: int, reuse: bool = False) -> tuple[list, float]:
+    """``sfm reconstruct`` into ``out`` (the whole output folder is kept); its models and wall time."""
     from sfm.reconstruct import ReconstructOptions, reconstruct
 
-    out = work / "ours"
+    report = out / "report.json"
+    if reuse and report.is_file():
+        data = json.loads(report.read_text())
+        log(f"reusing {out} (ours, {data.get('seconds')} s then)")
+        return _read_models(sorted((out / "sparse").glob("[0-9]*"), key=lambda p: int(p.name))), float(data["seconds"])
     shutil.rmtree(out, ignore_errors=True)
     t0 = time.perf_counter()
     result = reconstruct(images, out, camera_file, ReconstructOptions(workers=workers, progress=False))
     seconds = time.perf_counter() - t0
-    return [pycolmap.Reconstruction(p) for p in result.files.get("models", [])], seconds
+    return _read_models(result.files.get("models", [])), seconds
 
 
-def run_colmap(images: Path, camera_file: Path, work: Path) -> tuple[list, float]:
-    """COLMAP with the set's intrinsics held fixed (:func:`bench_common.colmap_reconstruct`)."""
+def run_colmap(images: Path, camera_file: Path, out: Path, reuse: bool = False) -> tuple[list, float]:
+    """COLMAP with the set's intrinsics held fixed into the run folder ``out`` (kept)."""
+    record = out / "colmap_run.json"
+    if reuse and record.is_file():
+        data = json.loads(record.read_text())
+        log(f"reusing {out} (colmap, {data['timings'].get('total')} s then)")
+        # the recorded folders, found under ``out`` (the run folder may have been moved)
+        return _read_models([out / "sparse" / Path(p).name for p in data.get("model_dirs", [])]), \
+            float(data["timings"]["total"])
     cameras = read_cameras_txt(camera_file)
-    return colmap_reconstruct(images, cameras[min(cameras)], work / "colmap")
+    return colmap_reconstruct(images, cameras[min(cameras)], out)
+
+
+def run_system(system: str, images: Path, camera_file: Path, out: Path, workers: int, reuse: bool) -> tuple[list, float]:
+    try:
+        if system == "ours":
+            return run_ours(images, camera_file, out, workers, reuse)
+        return run_colmap(images, camera_file, out, reuse)
+    except (DatasetError, ValueError, RuntimeError, OSError) as exc:
+        log(f"{images}: {system} failed: {exc}")
+        return [], float("nan")
+
+
+def compare_command(images: Path, camera_file: Path, gt: Path, work: Path) -> str:
+    """The ``sfm compare`` command that reuses the kept outputs of one set."""
+    return (f"sfm compare {images} -o {work / 'compare'} --camera {camera_file} --gt {gt} "
+            f"--ours {work / 'ours'} --colmap {work / 'colmap'}")
+
+
+def scaling_images(kitti: Path, work_root: Path, n: int) -> Path:
+    """A folder of links to the first ``n`` frames of the set (made once)."""
+    frames = sorted(p for p in (kitti / "images").iterdir() if p.is_file())
+    sub = work_root / f"{kitti.name}_first{n}" / "images"
+    sub.mkdir(parents=True, exist_ok=True)
+    wanted = {f.name for f in frames[:n]}
+    for old in sub.iterdir():
+        if old.name not in wanted:
+            old.unlink()
+    for f in frames[:n]:
+        if not (sub / f.name).exists():
+            (sub / f.name).symlink_to(f.resolve())
+    return sub
 
 
 def main(argv: list[str] | None = None) -> int:
     import pycolmap
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n", 1)[0])
-    parser.add_argument("--sets", nargs="*", metavar="NAME", help="sets to run (default: every set with a gt/)")
+    parser.add_argument("--sets", nargs="*", metavar="NAME",
+                        help="sets to run (default: every set with a gt/; none given: none, e.g. with --scaling)")
     parser.add_argument("--systems", nargs="+", choices=SYSTEMS, default=list(SYSTEMS))
     parser.add_argument("--workers", type=int, default=2, help="processes for ours (default 2)")
     parser.add_argument("--datasets", type=Path, default=DATASETS_ROOT)
-    parser.add_argument("--scaling", action="store_true", help="also time ours on 10, 25, 51 frames of kitti_snippet1")
+    parser.add_argument("--scaling", action="store_true",
+                        help=f"also run the first {', '.join(map(str, SCALING_FRAMES))} frames of {SCALING_SET}")
+    parser.add_argument("--scaling-systems", nargs="+", choices=SYSTEMS, default=["ours"],
+                        help="systems of the scaling runs (default ours)")
+    parser.add_argument("--reuse", action="store_true", help="read back outputs already in --work instead of running")
     parser.add_argument("--json-out", type=Path, metavar="FILE")
-    parser.add_argument("--work", type=Path, help="working folder (default: a temporary one)")
+    parser.add_argument("--work", type=Path, default=DEFAULT_WORK,
+                        help=f"folder of the kept outputs (default {DEFAULT_WORK})")
     args = parser.parse_args(argv)
-    sets = args.sets if args.sets else [s for s in discover_sets(args.datasets)]
-    work_root = args.work or Path(tempfile.mkdtemp(prefix="bench-reconstruct-"))
-    lines = []
+    if args.sets is None:
+        args.sets = discover_sets(args.datasets)
+    work_root = args.work.expanduser().resolve()
+    work_root.mkdir(parents=True, exist_ok=True)
+    log(f"outputs are kept under {work_root}")
+    lines, commands = [], []
 
     def emit(row: dict) -> None:
         line = json.dumps(row)
         print(line, flush=True)
         lines.append(line)
 
-    for name in sets:
+    for name in args.sets:
         folder = args.datasets / name
         if not (folder / "gt").is_dir() or not (folder / "cameras.txt").is_file():
             log(f"skipping {name}: no gt/ or cameras.txt")
             continue
         gt = pycolmap.Reconstruction(str(folder / "gt"))
+        work = work_root / name
+        work.mkdir(parents=True, exist_ok=True)
         for system in args.systems:
-            work = work_root / name
-            work.mkdir(parents=True, exist_ok=True)
             log(f"{name}: {system} ...")
-            try:
-                if system == "ours":
-                    models, seconds = run_ours(folder / "images", folder / "cameras.txt", work, args.workers)
-                else:
-                    models, seconds = run_colmap(folder / "images", folder / "cameras.txt", work)
-            except (DatasetError, ValueError, RuntimeError) as exc:
-                log(f"{name}: {system} failed: {exc}")
-                models, seconds = [], float("nan")
-            emit(_summary(name, system, models, gt, seconds))
+            out = work / system
+            models, seconds = run_system(system, folder / "images", folder / "cameras.txt", out, args.workers,
+                                         args.reuse)
+            emit({**_summary(name, system, models, gt, seconds), "output": str(out)})
+        commands.append(compare_command(folder / "images", folder / "cameras.txt", folder / "gt", work))
     if args.scaling:
-        kitti = args.datasets / "kitti_snippet1"
-        frames = sorted((kitti / "images").iterdir())
-        for n in (10, 25, 51):
-            sub = work_root / f"kitti_{n}" / "images"
-            sub.mkdir(parents=True, exist_ok=True)
-            for f in frames[:n]:
-                if not (sub / f.name).exists():
-                    (sub / f.name).symlink_to(f.resolve())
-            _, seconds = run_ours(sub, kitti / "cameras.txt", sub.parent, args.workers)
-            emit({"scaling": "kitti_snippet1", "frames": n, "seconds": round(seconds, 2),
-                  "seconds_per_image": round(seconds / n, 3)})
+        kitti = args.datasets / SCALING_SET
+        gt = pycolmap.Reconstruction(str(kitti / "gt"))
+        for n in SCALING_FRAMES:
+            images = scaling_images(kitti, work_root, n)
+            for system in args.scaling_systems:
+                log(f"{SCALING_SET} first {n}: {system} ...")
+                out = images.parent / system
+                models, seconds = run_system(system, images, kitti / "cameras.txt", out, args.workers, args.reuse)
+                row = _summary(SCALING_SET, system, models, gt, seconds)
+                emit({"scaling": SCALING_SET, "system": system, "frames": n, "seconds": round(seconds, 2),
+                      "seconds_per_image": round(seconds / n, 3), "registered": row["registered"],
+                      "models": row["models"], **{k: row[k] for k in ("pos_err_median", "pos_err_max",
+                                                                     "rot_err_median_deg", "mean_reproj_px",
+                                                                     "points3D")},
+                      "output": str(out)})
+            if set(args.scaling_systems) == set(SYSTEMS):
+                commands.append(compare_command(images, kitti / "cameras.txt", kitti / "gt", images.parent))
     if args.json_out:
         args.json_out.write_text("\n".join(lines) + "\n")
-    if args.work is None:
-        shutil.rmtree(work_root, ignore_errors=True)
+    log(f"outputs kept under {work_root}")
+    for cmd in commands:
+        log(f"compare without running again: {cmd}")
     return 0
 
 

@@ -11,10 +11,13 @@ scenes as on real matches:
 - :mod:`sfm.orientation.block`: :class:`Block` (the oriented model and its datum) and its
   robust bundle adjustment :func:`adjust_block`
 - :mod:`sfm.orientation.triplets`: :func:`orient_triplet`, :func:`orient_triplets` (through
-  any executor, reproducibly), :func:`orient_pair`
+  any executor, reproducibly), :func:`orient_pair`, :func:`estimate_scale` (the relative scale
+  of a triplet from precision-weighted distance ratios)
 - :mod:`sfm.orientation.linking`: :func:`link_two`, :func:`link_blocks` (triplets to
   quadruples, sextuples, ten-tuples, ...)
 - :mod:`sfm.orientation.sequence`: :func:`orient_sequence`, all of it for an ordered sequence
+- :mod:`sfm.orientation.densify`: :func:`densify_block`, all points of an oriented block from
+  every pair's correspondences (tracks of two and more images, one physical point per track)
 
 Example::
 
@@ -24,15 +27,18 @@ Example::
 """
 
 from sfm.orientation.block import AdjustOptions, AdjustResult, Block, adjust_block
+from sfm.orientation.densify import DensifyOptions, densify_block
 from sfm.orientation.inputs import Keypoints, PairCorrespondences, SequenceMatches, from_pair_matches, sequence_from_scene
 from sfm.orientation.linking import LinkOptions, LinkResult, Linking, link_blocks, link_two
 from sfm.orientation.sequence import SequenceOptions, SequenceResult, orient_sequence
 from sfm.orientation.triplets import (
+    ScaleEstimate,
     TripletInput,
     TripletModel,
     TripletOptions,
     orient_pair,
     orient_triplet,
+    estimate_scale,
     orient_triplets,
     triplet_inputs,
 )
@@ -41,6 +47,7 @@ __all__ = [
     "AdjustOptions",
     "AdjustResult",
     "Block",
+    "DensifyOptions",
     "Keypoints",
     "LinkOptions",
     "LinkResult",
@@ -48,11 +55,14 @@ __all__ = [
     "PairCorrespondences",
     "SequenceMatches",
     "SequenceOptions",
+    "ScaleEstimate",
     "SequenceResult",
     "TripletInput",
     "TripletModel",
     "TripletOptions",
     "adjust_block",
+    "densify_block",
+    "estimate_scale",
     "from_pair_matches",
     "link_blocks",
     "link_two",

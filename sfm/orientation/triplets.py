@@ -10,15 +10,24 @@ A triplet ``(a, b, c)`` of an ordered sequence (``(i, i+1, i+2)``) is oriented a
 2. **Tracks.** Keypoints of ``a`` matched in both pairs (inliers, one to one) are the
    *common points*; the pair ``b-c``, when given, confirms or contradicts them and completes
    points matched in one of the pairs only (:func:`sfm.orientation.tracks.triplet_tracks`).
-3. **Relative scale.** Each pair's common points are triangulated separately in ``a``'s
-   frame with unit baselines; the length of the baseline ``a-c`` in units of ``a-b`` is the
-   median over the common points of the ratio of their distances from ``a``'s centre,
-   ``|X_ab| / |X_ac|`` (points with a triangulation angle below ``min_angle_deg`` in either
-   pair are left out).
+3. **Relative scale** (:func:`estimate_scale`). Each pair's common points are triangulated
+   separately in ``a``'s frame with unit baselines; each point gives the length of the
+   baseline ``a-c`` in units of ``a-b`` as the ratio of its distances from ``a``'s centre,
+   ``|X_ab| / |X_ac|``. The ratios are combined in the log domain, each weighted by its
+   precision: a distance triangulated under the angle ``alpha`` has a relative standard
+   deviation of about ``sigma_ray / sin(alpha)`` (``sigma_ray`` the angular noise of a ray),
+   so ``log ratio`` has the variance ``sigma_ray^2 (1 / sin^2 alpha_ab + 1 / sin^2 alpha_ac)``.
+   The weighted median starts it; ratios whose normalized residual exceeds
+   ``scale_outlier_sigmas`` robust standard deviations (MAD of the normalized residuals) are
+   outliers; the weighted mean of the others is the estimate, with its standard error. Under
+   forward motion most common points are seen under small angles: they count, with their small
+   weights, instead of being left out (only points under less than ``scale_min_angle_deg`` in
+   either pair, whose distances are essentially unknown, are).
 4. **Three-ray check.** Every three-view point is intersected from its three rays
    (:func:`sfm.geometry.triangulation.triangulate_multiview`) and rejected when the
    intersection is not valid (behind a camera, degenerate), when its largest reprojection
-   error exceeds ``max_reproj_px`` or its triangulation angle is below ``min_angle_deg``.
+   error exceeds ``max_reproj_px`` or its triangulation angle is below ``min_angle_deg``
+   (independent of the scale estimate's ``scale_min_angle_deg``).
 5. **Bundle adjustment.** Robust sparse bundle adjustment of the three poses and the points
    (:func:`sfm.orientation.block.adjust_block`; the keypoints' covariances, e.g. from LSM,
    as weights).
@@ -62,7 +71,11 @@ class TripletOptions:
     two_view : relative orientation of each pair (``max_error_px`` should be about 3 times the
         noise of the matches; the default 1 px suits LSM matches)
     min_common_points : fewer common points (keypoints of ``a`` matched in both pairs) with a
-        usable scale ratio than this fail the triplet
+        usable scale ratio (the inliers of the scale estimate) than this fail the triplet
+    scale_min_angle_deg : a common point counts in the scale estimate when it is triangulated
+        under at least this angle in both pairs, degrees (its weight falls with the angle)
+    scale_outlier_sigmas : ratios farther than this many robust standard deviations (of the
+        precision-normalized residuals) from the weighted median are outliers of the scale
     max_reproj_px : the three-ray check rejects a point whose largest reprojection error
         exceeds this, pixels (also the two-view check of :func:`orient_pair`)
     min_angle_deg : ... or whose triangulation angle is below this, degrees
@@ -74,6 +87,8 @@ class TripletOptions:
 
     two_view: TwoViewOptions = field(default_factory=TwoViewOptions)
     min_common_points: int = 20
+    scale_min_angle_deg: float = 0.1
+    scale_outlier_sigmas: float = 3.0
     max_reproj_px: float = 3.0
     min_angle_deg: float = 1.0
     min_points: int = 20
@@ -87,8 +102,9 @@ class TripletOptions:
         if not isinstance(self.adjust, AdjustOptions):
             raise ValueError(f"adjust: expected AdjustOptions, got {type(self.adjust).__name__}")
         check_fields_at_least(self, 1, "min_common_points", "min_points")
-        check_fields_at_least(self, 0, "seed", "min_angle_deg")
+        check_fields_at_least(self, 0, "seed", "min_angle_deg", "scale_min_angle_deg")
         positive("max_reproj_px", self.max_reproj_px)
+        positive("scale_outlier_sigmas", self.scale_outlier_sigmas)
 
 
 @dataclass(frozen=True, eq=False)
@@ -140,8 +156,8 @@ class TripletModel:
     reason : why it failed ("" on success)
     block : the oriented :class:`~sfm.orientation.block.Block` (poses, points with their
         observations, sigma0, covariances on request), None on failure
-    baseline_ratio : length of the baseline a-c in units of a-b from the median of the
-        distance ratios (before the bundle adjustment); NaN when not estimated
+    baseline_ratio : length of the baseline a-c in units of a-b from the precision-weighted
+        distance ratios (:func:`estimate_scale`, before the bundle adjustment); NaN when not estimated
     report : JSON-ready record of every decision: both pairs' two-view reports (GRIC scores),
         the track counts, the scale-ratio statistics, the points rejected by the three-ray
         check and why, the bundle adjustment (iterations, sigma0, outliers removed) and timings
@@ -216,42 +232,96 @@ def _normalized(camera: Camera, keypoints: Keypoints, ids: np.ndarray) -> np.nda
     return camera.cam_from_img(keypoints.xy[ids])
 
 
-def _robust_stats(values: np.ndarray) -> dict:
-    """Median, robust relative spread and quantiles of positive ``values``, JSON-ready."""
-    med = float(np.median(values))
-    return {"count": int(len(values)), "median": med,
-            "robust_relative_std": float(_MAD_SCALE * np.median(np.abs(values - med)) / med),
-            "q10": float(np.quantile(values, 0.1)), "q90": float(np.quantile(values, 0.9))}
+def _weighted_median(values: np.ndarray, weights: np.ndarray) -> float:
+    """The weighted median of ``values (N,)`` with positive ``weights (N,)`` (lower one on a tie)."""
+    order = np.argsort(values, kind="stable")
+    cum = np.cumsum(weights[order])
+    return float(values[order][np.searchsorted(cum, 0.5 * cum[-1])])
 
 
-def _baseline_ratio(xa: np.ndarray, xb: np.ndarray, xc: np.ndarray, b_from_a: Rigid3, c_from_a: Rigid3,
-                    min_angle_deg: float) -> tuple[np.ndarray, np.ndarray]:
-    """Per common point the ratio ``|X_ab| / |X_ac|`` of its distances from a's centre.
+@dataclass(frozen=True)
+class ScaleEstimate:
+    """The relative scale of a triplet from its common points (:func:`estimate_scale`).
+
+    Attributes
+    ----------
+    ratio : length of the baseline a-c in units of a-b (NaN when not estimated)
+    usable : (M,) the point's two triangulations are valid, under angles of at least the gate
+    inlier : (M,) usable and consistent with the estimate (the points the estimate is made of)
+    point_ratio : (M,) each point's ratio ``|X_ab| / |X_ac|`` (NaN where not usable)
+    report : JSON-ready: counts, the estimate and its relative standard error (from the scatter
+        of the points, given the two relative orientations, whose own errors come on top), the
+        unweighted median of the usable ratios, the robust spread of the normalized residuals
+        (the angular noise of a ray, radians), quantiles of the ratios and the median angles
+    """
+
+    ratio: float
+    usable: np.ndarray
+    inlier: np.ndarray
+    point_ratio: np.ndarray
+    report: dict
+
+
+def estimate_scale(xa: np.ndarray, xb: np.ndarray, xc: np.ndarray, b_from_a: Rigid3, c_from_a: Rigid3,
+                   min_angle_deg: float = 0.1, outlier_sigmas: float = 3.0) -> ScaleEstimate:
+    """The length of the baseline a-c in units of a-b, from common points weighted by their precision.
 
     Parameters
     ----------
     xa, xb, xc : (M, 2) normalized coordinates of the common points in a, b, c
     b_from_a, c_from_a : unit-baseline relative poses
+    min_angle_deg : points triangulated under a smaller angle in either pair are not used
+    outlier_sigmas : outlier threshold on the normalized residuals, robust standard deviations
 
     Returns
     -------
-    ratio : (M,) the ratio (NaN where not usable)
-    usable : (M,) both triangulations valid with angles of at least ``min_angle_deg``
+    ScaleEstimate (see the module docstring for the estimator). The log ratio of point ``i``
+    has the standard deviation ``sigma_ray * sqrt(1 / sin^2 alpha_ab + 1 / sin^2 alpha_ac)``;
+    ``sigma_ray`` is estimated as the MAD of ``(log ratio - weighted median) / sqrt(...)``.
     """
+    m = len(xa)
     finite = np.isfinite(xa).all(axis=1) & np.isfinite(xb).all(axis=1) & np.isfinite(xc).all(axis=1)
-    ratio = np.full(len(xa), np.nan)
-    usable = np.zeros(len(xa), bool)
+    point_ratio = np.full(m, np.nan)
+    usable = np.zeros(m, bool)
+    inlier = np.zeros(m, bool)
+    report: dict = {"common": int(m), "usable": 0, "inliers": 0}
     if not finite.any():
-        return ratio, usable
-    t_ab = triangulate_two_view(xa[finite], xb[finite], b_from_a)
-    t_ac = triangulate_two_view(xa[finite], xc[finite], c_from_a)
-    ok = t_ab.valid & t_ac.valid & (t_ab.angle_deg >= min_angle_deg) & (t_ac.angle_deg >= min_angle_deg)
-    d_ab = np.linalg.norm(np.where(ok[:, None], t_ab.points, 1.0), axis=1)
-    d_ac = np.linalg.norm(np.where(ok[:, None], t_ac.points, 1.0), axis=1)
+        return ScaleEstimate(float("nan"), usable, inlier, point_ratio, report)
     idx = np.flatnonzero(finite)
-    ratio[idx[ok]] = d_ab[ok] / d_ac[ok]
-    usable[idx[ok]] = True
-    return ratio, usable
+    t_ab = triangulate_two_view(xa[idx], xb[idx], b_from_a)
+    t_ac = triangulate_two_view(xa[idx], xc[idx], c_from_a)
+    ok = t_ab.valid & t_ac.valid & (t_ab.angle_deg >= min_angle_deg) & (t_ac.angle_deg >= min_angle_deg)
+    ok &= (t_ab.angle_deg > 0) & (t_ac.angle_deg > 0)
+    idx = idx[ok]
+    if len(idx) == 0:
+        return ScaleEstimate(float("nan"), usable, inlier, point_ratio, report)
+    d_ab = np.linalg.norm(t_ab.points[ok], axis=1)
+    d_ac = np.linalg.norm(t_ac.points[ok], axis=1)
+    usable[idx] = True
+    point_ratio[idx] = d_ab / d_ac
+    log_ratio = np.log(d_ab / d_ac)
+    # relative variance of each log ratio in units of the (unknown) angular noise of a ray
+    var = 1.0 / np.sin(np.radians(t_ab.angle_deg[ok])) ** 2 + 1.0 / np.sin(np.radians(t_ac.angle_deg[ok])) ** 2
+    w = 1.0 / var
+    start = _weighted_median(log_ratio, w)
+    normalized = (log_ratio - start) * np.sqrt(w)
+    sigma_ray = _MAD_SCALE * float(np.median(np.abs(normalized)))
+    good = np.abs(normalized) <= outlier_sigmas * max(sigma_ray, 1e-12)
+    estimate = float(np.sum(w[good] * log_ratio[good]) / np.sum(w[good]))
+    # the noise again from the inliers about the estimate (the standard error's scale)
+    resid = (log_ratio[good] - estimate) * np.sqrt(w[good])
+    dof = max(int(good.sum()) - 1, 1)
+    sigma_in = float(np.sqrt(np.sum(resid ** 2) / dof))
+    inlier[idx[good]] = True
+    ratio = float(np.exp(estimate))
+    usable_ratios = d_ab / d_ac
+    report.update(usable=int(len(idx)), inliers=int(good.sum()), estimate=ratio,
+                  relative_std=float(sigma_in / np.sqrt(np.sum(w[good]))),
+                  median=float(np.median(usable_ratios)), ray_noise_rad=sigma_ray,
+                  q10=float(np.quantile(usable_ratios, 0.1)), q90=float(np.quantile(usable_ratios, 0.9)),
+                  angle_ab_median_deg=float(np.median(t_ab.angle_deg[ok])),
+                  angle_ac_median_deg=float(np.median(t_ac.angle_deg[ok])))
+    return ScaleEstimate(ratio, usable, inlier, point_ratio, report)
 
 
 def three_ray_check(xn: np.ndarray, poses: Sequence[Rigid3], cameras: Sequence[Camera], max_reproj_px: float,
@@ -367,17 +437,17 @@ def orient_triplet(triplet: TripletInput, options: TripletOptions | None = None,
     xn = np.stack([_normalized(cam_a, kp_a, kp[:, 0]), _normalized(cam_b, kp_b, kp[:, 1]),
                    _normalized(cam_c, kp_c, kp[:, 2])], axis=1).reshape(-1, 3, 2)
     d = tracks.direct
-    ratio, usable = _baseline_ratio(xn[d, 0], xn[d, 1], xn[d, 2], pairs["ab"].pose, pairs["ac"].pose,
-                                    options.min_angle_deg)
-    if usable.sum() < options.min_common_points:
+    scale = estimate_scale(xn[d, 0], xn[d, 1], xn[d, 2], pairs["ab"].pose, pairs["ac"].pose,
+                           options.scale_min_angle_deg, options.scale_outlier_sigmas)
+    report["baseline_ratio"] = scale.report
+    if scale.inlier.sum() < options.min_common_points:
         counts = tracks.counts
-        return _failed(triplet.images, f"too few common points: {int(usable.sum())} with a usable scale ratio "
+        return _failed(triplet.images, f"too few common points: {int(scale.inlier.sum())} with a usable scale ratio "
                                        f"({counts['direct']} matched in both pairs, {counts['conflicts']} of them "
-                                       f"contradicted by the pair ({b}, {c})), need {options.min_common_points}",
-                       report, t0)
-    stats = _robust_stats(ratio[usable])
-    s = stats["median"]
-    report["baseline_ratio"] = stats
+                                       f"contradicted by the pair ({b}, {c}), {int(scale.usable.sum())} triangulated "
+                                       f"under at least {options.scale_min_angle_deg} deg in both), "
+                                       f"need {options.min_common_points}", report, t0)
+    s = scale.ratio
     c_from_a = Rigid3(pairs["ac"].pose.rotation, s * pairs["ac"].pose.translation)
     poses = (Rigid3.identity(), pairs["ab"].pose, c_from_a)
     report["seconds_scale"] = round(time.perf_counter() - t1, 4)
