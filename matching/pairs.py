@@ -2,34 +2,53 @@
 
 :func:`prepare_image` builds the pyramid of an image and runs the Förstner operator on every level
 (:class:`ImageFeatures`, computed once per image and shared by all the pairs it is in; the
-rotation-normalized correlation patches of each level are cached in it on first use).
+correlation patches of each level are cached in it on first use).
 :func:`match_pair` then matches two prepared images:
 
 1. **Start level.** The coarsest pyramid level on which both images have at least
    ``PairOptions.start_min_points`` Förstner points (Mayer extracts points "at a resolution of about
    100 x 100 pixels"; the top level of our pyramids often has too few points for a reliable
    orientation, so we start lower when it does). If no level has that many, the level with the
-   most points (the smaller count of the two images) is used; if the orientation fails there, the
-   next finer level is tried (``start_attempts`` levels in all). On it, every point of image 1 is
-   correlated with every point of image 2 (patches normalized by the point's orientation, the
-   eigenvector of the structure tensor); mutual best matches with a correlation coefficient (CCC)
-   of at least ``min_ccc`` = 0.5 are candidates. Each candidate is checked by affine least-squares
-   matching (LSM; kept with CCC >= 0.8 and an estimated accuracy ``sigma`` <= 0.1 px of that level,
-   :class:`matching.lsm.LsmOptions`), and the relative orientation is estimated robustly on the
-   LSM positions with :func:`sfm.geometry.two_view.estimate_two_view` (five-point RANSAC, GRIC),
-   the cameras scaled to the level (``camera.scaled(0.5**l)``, which follows the same pixel-centre
-   convention as :func:`matching.pyramid.level_to_level`).
+   most points (the smaller count of the two images) is used. On it, every point of image 1 is
+   correlated with every point of image 2 (``frames``: patches normalized by the point's
+   orientation, the eigenvector of the structure tensor, and patches in the image axes, the better
+   of the two; :mod:`matching.correlation`); mutual best matches with a correlation coefficient
+   (CCC) of at least ``min_ccc`` = 0.5 are candidates. Each candidate is checked by affine
+   least-squares matching (LSM, ``start_lsm``: CCC >= 0.8, estimated accuracy ``sigma`` <= 0.3 px
+   of that level, up to 40 iterations; :class:`matching.lsm.LsmOptions`), and the relative
+   orientation is estimated robustly on the LSM positions with
+   :func:`sfm.geometry.two_view.estimate_two_view` (five-point RANSAC, GRIC; at least
+   ``start_min_matches`` inliers), the cameras scaled to the level (``camera.scaled(0.5**l)``,
+   which follows the same pixel-centre convention as :func:`matching.pyramid.level_to_level`).
+   These few matches (the mutual best over the whole image, under a wide baseline often a few
+   dozen) only seed the orientation: with ``rematch_start`` the start level is matched a second
+   time, guided by it as in 2. with the strict ``lsm``, and oriented again with at least
+   ``min_matches`` inliers. If that fails, the next finer level is tried (``start_attempts``
+   levels in all), and finally the seed matches of all the attempted levels together, on the
+   finest of them (each level contributes other points).
 2. **Down the pyramid.** On each finer level down to ``finest_level``, a point ``j`` of image 2
    is a candidate for point ``i`` of image 1 only within the *epipolar band* of ``i`` under the
    essential matrix of the previous level (half width ``band_px`` pixels of this level, widened to
    ``band_sigmas`` times the previous level's RMS Sampson error carried to this level), and within
-   the *disparity window* predicted from the inlier matches of the previous level: the median
-   displacement of its ``window_neighbors`` nearest coarser matches, radius ``window_px`` pixels
-   of this level plus ``window_spread`` times the spread of those displacements (the 90th
-   percentile over the points, so one radius per level). All of this is done on undistorted pixel
-   coordinates of the level, where the epipolar lines are straight. The mutual best candidates
-   (CCC >= ``min_ccc``) go through LSM, started with the affine part of the nearest coarser match,
-   and the orientation is estimated again on the level's LSM matches; each level's orientation is
+   the *disparity window* predicted from the inlier matches of the previous level: each of the
+   ``window_neighbors`` nearest coarser matches predicts the point's position (``window_model``;
+   by default the point of its epipolar line at the neighbour's depth under the previous level's
+   relative pose), the window is centred on the median prediction, with a radius of ``window_px``
+   pixels of this level plus ``window_spread`` times the spread of the predictions (per point, or
+   the 90th percentile over the points with ``window_per_point=False``). All of this is done on
+   undistorted pixel coordinates of the level, where the epipolar lines are straight. The mutual
+   best candidates (CCC >= ``min_ccc``) go through LSM, started with the affine part of the
+   nearest coarser match. Where that gives fewer than ``search_below`` matches
+   (``search_below_finest`` on ``finest_level``; wide baselines,
+   where few corners repeat under the foreshortening), the points of image 1 left without a match
+   are also searched for along their epipolar lines: an axis-aligned patch of image 1 against
+   patches of image 2 sampled every ``search_step`` pixel of the line inside the window, through
+   the affine map of the nearest coarser match (:func:`matching.correlation.match_positions`), the
+   best position (CCC >= ``search_min_ccc``) through LSM; on ``finest_level`` the inliers of the
+   previous level are then also carried to it and refined by LSM (they keep their Förstner points
+   and level, ``PairMatches.level``). Two matches whose image-2 positions are
+   closer than ``unique_px`` are one point matched twice: the one of the larger LSM CCC is kept.
+   The orientation is then estimated again on the level's LSM matches; each level's orientation is
    more precise than the last (Mayer: images over 1 Mpixel are oriented again on a finer level).
    The levels above ``finest_level`` only guide the next one, so there only the strongest
    ``guide_max_points`` points of each image are matched. A level that yields fewer than
@@ -44,10 +63,11 @@ rotation-normalized correlation patches of each level are cached in it on first 
    image 1), with ``lsm_level0`` on level 0. Either way the final orientation is estimated on the
    level-0 matches with the original cameras, and its inliers are the matches returned.
 
-   LSM converges linearly here (about 0.4 of the error is left after each Gauss-Newton step on
-   real images), so its iterations dominate the run time; the defaults stop at a step of 0.01 px
-   (the accuracy of good matches is 0.03 to 0.05 px) after at most 15 (coarser levels) or 20
-   (level 0) iterations.
+   LSM's iterations dominate the run time; the defaults stop at a step of 0.01 px (the accuracy
+   of good matches is 0.03 to 0.05 px) after at most 15 (coarser levels) or 20 (level 0)
+   iterations. Matches that need more are not worth them: on the Middlebury rings those
+   converging after 20 to 60 iterations lie 0.2 to 0.8 px from the reference epipolar lines, those
+   converging within 20 about 0.07 to 0.2 px.
 
 A pair that cannot be matched or oriented (no points, too few matches, no essential matrix) gives
 a :class:`PairMatches` with zero matches and the reason in ``report["reason"]`` (also logged on
@@ -59,6 +79,7 @@ covariances are in level-0 pixels (centre of the top-left pixel at (0, 0), :mod:
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from dataclasses import dataclass, field
@@ -67,10 +88,11 @@ from numbers import Integral
 import numpy as np
 from scipy.spatial import cKDTree
 
-from matching.correlation import extract_patches, initial_affine, match_all, match_guided, normalize_patches
+from matching.correlation import (extract_patches, initial_affine, match_all, match_guided, match_positions,
+                                  normalize_patches)
 from matching.foerstner import FoerstnerOptions, Points, detect_pyramid
 from matching.image_io import Image
-from matching.lsm import LsmOptions, least_squares_match
+from matching.lsm import LsmOptions, LsmResult, least_squares_match
 from matching.pyramid import DEFAULT_SIGMA, DEFAULT_TOP_SIZE, Pyramid, build_pyramid, level_to_level
 from matching.tracking import TrackOptions, to_finer_level, track_to_level0
 from sfm.geometry.camera import Camera
@@ -82,6 +104,10 @@ log = logging.getLogger("sfm")
 
 #: Quantile of the per-point spread of the neighbours' displacements that sets a level's window radius.
 WINDOW_SPREAD_QUANTILE = 0.9
+#: Patch frames of the correlation (:attr:`PairOptions.frames`).
+FRAMES = ("oriented", "axis", "both")
+#: How a coarser match predicts a point's position (:attr:`PairOptions.window_model`).
+WINDOW_MODELS = ("depth", "affine", "displacement")
 
 
 def _check_int(name: str, value, minimum: int) -> int:
@@ -154,25 +180,30 @@ class ImageFeatures:
         """``(H, W)`` of level 0."""
         return self.pyramid[0].shape
 
-    def descriptors(self, level: int, size: int) -> tuple[np.ndarray, np.ndarray]:
-        """Rotation-normalized, zero-mean unit-norm patches of the points of ``level`` (cached).
+    def descriptors(self, level: int, size: int, frame: str = "oriented") -> tuple[np.ndarray, np.ndarray]:
+        """Zero-mean unit-norm patches of the points of ``level`` (cached).
 
         Parameters
         ----------
         level : pyramid level
         size : odd patch side, pixels of the level
+        frame : ``"oriented"`` (rotation-normalized: in the frame of each point's orientation) or
+            ``"axis"`` (in the image axes)
 
         Returns
         -------
         descriptors : (N, size * size), zero rows where not valid
         valid : (N,) the patch lies inside the image and is not constant
         """
-        key = (_check_int("level", level, 0), _check_int("size", size, 3))
+        key = (_check_int("level", level, 0), _check_int("size", size, 3), frame)
+        if frame not in FRAMES[:2]:
+            raise ValueError(f"frame: must be 'oriented' or 'axis', got {frame!r}")
         if level >= len(self.pyramid):
             raise ValueError(f"level: the pyramid has levels 0..{len(self.pyramid) - 1}, got {level}")
         if key not in self._descriptors:
             pts = self.points[level]
-            patches, valid = extract_patches(self.pyramid[level], pts.xy, pts.orientation, size)
+            theta = pts.orientation if frame == "oriented" else None
+            patches, valid = extract_patches(self.pyramid[level], pts.xy, theta, size)
             self._descriptors[key] = normalize_patches(patches, valid)
         return self._descriptors[key]
 
@@ -216,6 +247,10 @@ class PairOptions:
     start_attempts : levels tried as the start, from the start level down (a start level whose
         orientation fails hands over to the next finer one)
     patch_size : odd side of the correlation patches, pixels
+    frames : patch frames of the correlation: ``"oriented"`` (rotation-normalized by each point's
+        orientation, Mayer), ``"axis"`` (image axes) or ``"both"`` (the larger CCC of the two; the
+        axis-aligned frame wins where the images are hardly rotated against each other and the
+        orientations change under foreshortening, the oriented one under rotation)
     min_ccc : smallest correlation coefficient of a candidate (Mayer: 0.5, loose; LSM checks again)
     half_turn : also correlate with patch 2 turned by 180 degrees (orientations are modulo pi)
     band_px : smallest half width of the epipolar band, pixels
@@ -223,13 +258,44 @@ class PairOptions:
         carried to this level (doubled per level)
     window_neighbors : coarser matches that predict the displacement of a point (0: no window)
     window_px : smallest radius of the disparity window, pixels
-    window_spread : the radius adds this many times the 90th percentile of the spread of the
-        neighbours' displacements (largest distance from their median), carried to this level
+    window_spread : the radius adds this many times the spread of the neighbours' predictions
+        (largest distance from their median), carried to this level: of each point with
+        ``window_per_point``, else the 90th percentile over the points (one radius per level)
+    window_model : how a neighbour predicts a point's position: ``"depth"`` (the point of its
+        epipolar line at the neighbour's inverse depth under the previous level's relative pose:
+        the rotation's share of the motion, the same at every depth, is exact, only the depth is
+        borrowed), ``"affine"`` (the neighbour's LSM affine map, ``x2 + A (x - x1)``) or
+        ``"displacement"`` (the neighbour's ``x2 - x1``)
+    window_per_point : a disparity window per point (see ``window_spread``), else one per level
     guide_max_points : on the guided levels above ``finest_level`` only the strongest this many
         points of each image are matched (``None``: all); those levels serve the orientation and the
         displacement prior of the next level, for which a thousand matches are plenty
     min_matches : a level with fewer inliers than this ends the descent (and fails the pair on the
         start level)
+    start_lsm : least-squares matching of the start level's all-against-all candidates; its matches
+        only serve the first orientation (with ``rematch_start``), so its thresholds may be looser
+        and its iterations more than ``lsm``'s (the candidates are few)
+    start_min_matches : inliers the first orientation needs at least (with ``rematch_start``; the
+        re-matched start level needs ``min_matches``)
+    rematch_start : match the start level a second time, guided by its first orientation (as a
+        guided level, with ``lsm``): the epipolar band admits partners that are not the mutual best
+        over the whole image
+    search_below : a guided level above ``finest_level`` (or the start level matched again) whose
+        point-to-point candidates give fewer LSM matches than this also searches along the epipolar
+        lines: every unmatched point of image 1 is correlated with image 2 at every ``search_step``
+        pixels of its epipolar line inside its disparity window (an axis-aligned patch against one
+        sampled through the affine map of the nearest coarser match,
+        :func:`matching.correlation.match_positions`), and the best position goes through LSM
+        (0: never; needs ``window_neighbors`` > 0); those levels only guide the next one, a hundred
+        matches do that
+    search_below_finest : the same for ``finest_level``, whose matches are the result; there the
+        previous level's inliers are also carried to it by LSM
+    search_step : spacing of the positions searched along an epipolar line, pixels
+    search_min_ccc : smallest CCC of the best position of a search (higher than ``min_ccc``: the
+        search sees every position of a line, not only points, and positions of a CCC below 0.7
+        rarely pass LSM)
+    unique_px : two matches of one level whose image-2 positions are closer than this are one
+        point matched twice: only the one with the larger LSM CCC is kept
     lsm : least-squares matching on the levels above 0 (thresholds in pixels of that level)
     lsm_level0 : least-squares matching on level 0, by matching or tracking (a larger template than
         on the coarser levels: the finest level's corners are small, and their precision grows
@@ -241,6 +307,7 @@ class PairOptions:
     finest_level: int = 0
     start_attempts: int = 2
     patch_size: int = 15
+    frames: str = "oriented"
     min_ccc: float = 0.5
     half_turn: bool = True
     band_px: float = 2.0
@@ -248,8 +315,19 @@ class PairOptions:
     window_neighbors: int = 8
     window_px: float = 6.0
     window_spread: float = 2.0
+    window_model: str = "depth"
+    window_per_point: bool = True
     guide_max_points: int | None = 1000
     min_matches: int = 20
+    start_lsm: LsmOptions = field(
+        default_factory=lambda: LsmOptions(tolerance=0.01, max_iterations=40, max_sigma=0.3))
+    start_min_matches: int = 15
+    rematch_start: bool = True
+    search_below: int = 100
+    search_below_finest: int = 200
+    search_step: float = 1.0
+    search_min_ccc: float = 0.7
+    unique_px: float = 1.0
     lsm: LsmOptions = field(default_factory=lambda: LsmOptions(tolerance=0.01, max_iterations=15))
     lsm_level0: LsmOptions = field(
         default_factory=lambda: LsmOptions(patch_size=25, tolerance=0.01, max_iterations=20))
@@ -261,6 +339,8 @@ class PairOptions:
         _check_int("start_attempts", self.start_attempts, 1)
         if _check_int("patch_size", self.patch_size, 3) % 2 == 0:
             raise ValueError(f"patch_size: must be odd, got {self.patch_size!r}")
+        if self.frames not in FRAMES:
+            raise ValueError(f"frames: must be one of {FRAMES}, got {self.frames!r}")
         in_range("min_ccc", self.min_ccc, -1.0, 1.0)
         if not isinstance(self.half_turn, bool):
             raise ValueError(f"half_turn: expected a bool, got {self.half_turn!r}")
@@ -269,9 +349,22 @@ class PairOptions:
         _check_int("window_neighbors", self.window_neighbors, 0)
         positive("window_px", self.window_px)
         in_range("window_spread", self.window_spread, 0.0, np.inf)
+        if self.window_model not in WINDOW_MODELS:
+            raise ValueError(f"window_model: must be one of {WINDOW_MODELS}, got {self.window_model!r}")
+        if not isinstance(self.window_per_point, bool):
+            raise ValueError(f"window_per_point: expected a bool, got {self.window_per_point!r}")
         if self.guide_max_points is not None:
             _check_int("guide_max_points", self.guide_max_points, 5)
         _check_int("min_matches", self.min_matches, 5)
+        _check_type("start_lsm", self.start_lsm, LsmOptions)
+        _check_int("start_min_matches", self.start_min_matches, 5)
+        if not isinstance(self.rematch_start, bool):
+            raise ValueError(f"rematch_start: expected a bool, got {self.rematch_start!r}")
+        _check_int("search_below", self.search_below, 0)
+        _check_int("search_below_finest", self.search_below_finest, 0)
+        positive("search_step", self.search_step)
+        in_range("search_min_ccc", self.search_min_ccc, -1.0, 1.0)
+        in_range("unique_px", self.unique_px, 0.0, np.inf)
         _check_type("lsm", self.lsm, LsmOptions)
         _check_type("lsm_level0", self.lsm_level0, LsmOptions)
         _check_type("two_view", self.two_view, TwoViewOptions)
@@ -289,8 +382,10 @@ class PairMatches:
     ccc : (N,) LSM correlation coefficient on level 0
     sigma : (N,) level-0 pixels, ``sqrt(largest eigenvalue of cov2)``
     index1 : (N,) index of the match's Förstner point in ``features1.points[level]``
-    index2 : (N,) index of the match's Förstner point in ``features2.points[level]``
-    level : (N,) pyramid level on which the match was found by correlation
+    index2 : (N,) index of the match's Förstner point in ``features2.points[level]``, -1 for a match
+        found by the search along the epipolar line (image 2 has no Förstner point there)
+    level : (N,) pyramid level of the match's Förstner points (``index1``, ``index2``): the level it
+        was found on by correlation, or a coarser one whose match was carried to the finest level
     two_view : the final orientation, estimated on the ``report["final"]["candidates"]`` level-0
         matches of which ``x1, x2`` are the inliers (``two_view.inlier_mask`` selects them); None
         when the pair failed before it
@@ -335,37 +430,80 @@ class _LevelMatches:
     """LSM-checked matches of one level (M), positions in pixels of that level."""
 
     level: int
-    i1: np.ndarray  # (M,) point indices on the level
-    i2: np.ndarray
+    i1: np.ndarray  # (M,) point indices on level ``src``
+    i2: np.ndarray  # (M,) point indices on level ``src``, -1 for a match found by the search along the lines
     x1: np.ndarray  # (M, 2) image-1 template centres
     x2: np.ndarray  # (M, 2) LSM positions in image 2
     A: np.ndarray  # (M, 2, 2) LSM affine parts
     cov: np.ndarray  # (M, 2, 2)
     ccc: np.ndarray  # (M,)
     sigma: np.ndarray  # (M,)
+    src: np.ndarray | None = None  # (M,) level of the Förstner points i1, i2 (None: all ``level``)
+
+    NAMES = ("i1", "i2", "x1", "x2", "A", "cov", "ccc", "sigma", "src")
+
+    def __post_init__(self) -> None:
+        if self.src is None:
+            object.__setattr__(self, "src", np.full(len(self.i1), self.level, dtype=np.intp))
+
+    def __len__(self) -> int:
+        return len(self.i1)
 
     def subset(self, mask: np.ndarray) -> "_LevelMatches":
-        names = ("i1", "i2", "x1", "x2", "A", "cov", "ccc", "sigma")
-        return _LevelMatches(self.level, *(getattr(self, f)[mask] for f in names))
+        return _LevelMatches(self.level, *(getattr(self, f)[mask] for f in self.NAMES))
+
+    @staticmethod
+    def concatenate(level: int, parts: list["_LevelMatches"]) -> "_LevelMatches":
+        return _LevelMatches(level, *(np.concatenate([getattr(p, f) for p in parts]) for f in _LevelMatches.NAMES))
+
+    @staticmethod
+    def from_lsm(level: int, i1: np.ndarray, i2: np.ndarray, x1: np.ndarray, res: LsmResult,
+                 src: np.ndarray | None = None) -> "_LevelMatches":
+        ok = res.success
+        return _LevelMatches(level, i1[ok], i2[ok], x1[ok], res.x2[ok], res.A[ok], res.cov[ok], res.ccc[ok],
+                             res.sigma[ok], None if src is None else src[ok])
+
+
+def _level_lsm(options: PairOptions, level: int) -> LsmOptions:
+    return options.lsm_level0 if level == 0 else options.lsm
 
 
 def _lsm_check(f1: ImageFeatures, f2: ImageFeatures, level: int, i1: np.ndarray, i2: np.ndarray, A0: np.ndarray,
-               options: PairOptions) -> _LevelMatches:
+               lsm: LsmOptions) -> _LevelMatches:
     """LSM of the correlation candidates ``(i1, i2)`` started at the Förstner points with ``A0 (M, 2, 2)``;
     returns the successful ones."""
-    x1 = f1.points[level].xy[i1]
-    res = least_squares_match(f1.pyramid[level], f2.pyramid[level], x1, f2.points[level].xy[i2], A0,
-                              options.lsm_level0 if level == 0 else options.lsm)
-    ok = res.success
-    return _LevelMatches(level, i1[ok], i2[ok], x1[ok], res.x2[ok], res.A[ok], res.cov[ok], res.ccc[ok], res.sigma[ok])
+    x1, x2 = f1.points[level].xy[i1], f2.points[level].xy[i2]
+    return _LevelMatches.from_lsm(level, i1, i2, x1, least_squares_match(f1.pyramid[level], f2.pyramid[level], x1,
+                                                                        x2, A0, lsm))
+
+
+def _unique(matches: _LevelMatches, radius: float) -> _LevelMatches:
+    """Of matches whose image-2 positions lie within ``radius`` of each other (one point of image 2
+    matched twice) only the one with the largest LSM CCC (the first on ties)."""
+    if len(matches) < 2 or radius <= 0:
+        return matches
+    pairs = cKDTree(matches.x2).query_pairs(radius, output_type="ndarray")
+    if len(pairs) == 0:
+        return matches
+    keep = np.ones(len(matches), bool)
+    order = np.argsort(-matches.ccc, kind="stable")
+    rank = np.empty(len(order), np.intp)
+    rank[order] = np.arange(len(order))
+    worse = np.where(rank[pairs[:, 0]] > rank[pairs[:, 1]], pairs[:, 0], pairs[:, 1])
+    keep[worse] = False
+    return matches.subset(keep)
 
 
 def _orient(x1: np.ndarray, x2: np.ndarray, camera1: Camera, camera2: Camera, options: PairOptions,
-            rng: np.random.Generator) -> TwoViewResult | None:
+            rng: np.random.Generator, min_matches: int | None = None) -> TwoViewResult | None:
     """Robust relative orientation, or None when there are too few matches to try."""
-    if len(x1) < max(5, options.min_matches):
+    need = options.min_matches if min_matches is None else min_matches
+    if len(x1) < max(5, need):
         return None
-    return estimate_two_view(x1, x2, camera1, camera2, options.two_view, rng)
+    two_view = options.two_view
+    if need < two_view.min_inliers:
+        two_view = dataclasses.replace(two_view, min_inliers=need)
+    return estimate_two_view(x1, x2, camera1, camera2, two_view, rng)
 
 
 def _fundamental(E: np.ndarray, camera1: Camera, camera2: Camera) -> np.ndarray:
@@ -373,32 +511,153 @@ def _fundamental(E: np.ndarray, camera1: Camera, camera2: Camera) -> np.ndarray:
     return np.linalg.inv(camera2.K).T @ E @ np.linalg.inv(camera1.K)
 
 
-def _neighbour_prior(u1: np.ndarray, coarse_u1: np.ndarray, coarse_u2: np.ndarray,
-                     k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Displacement predicted for points ``u1 (N, 2)`` by the median of their ``k`` nearest coarser
-    matches ``coarse_u1 -> coarse_u2`` (M, 2), the spread of those displacements (N,) (largest
-    distance from the median) and the index of the nearest coarser match (N,)."""
+def _inverse_depths(n1: np.ndarray, n2: np.ndarray, pose) -> np.ndarray:
+    """Inverse depths ``rho`` (M,) of matches ``n1 -> n2`` (normalized image coordinates, M x 2) under
+    ``pose`` (cam2_from_cam1, unit translation): image 2 sees ``R (n1, 1) + rho t``, ``rho`` by least
+    squares along the epipolar line (0 where the translation does not move the point)."""
+    a = homogeneous(n1) @ pose.rotation.T  # (M, 3)
+    t = pose.translation
+    d = t[None, :2] - n2 * t[2]  # d rho = n2 a_z - a_xy
+    r = n2 * a[:, 2:] - a[:, :2]
+    den = np.einsum("mk,mk->m", d, d)
+    return np.where(den > 1e-18, np.einsum("mk,mk->m", d, r) / np.where(den > 1e-18, den, 1.0), 0.0)
+
+
+def _neighbour_prior(u1: np.ndarray, coarse_u1: np.ndarray, coarse_u2: np.ndarray, coarse_A: np.ndarray, k: int,
+                     model: str, pose=None, camera1: Camera | None = None,
+                     camera2: Camera | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Position in image 2 predicted for points ``u1 (N, 2)`` (undistorted pixels) by their ``k``
+    nearest coarser matches ``coarse_u1 -> coarse_u2`` (M, 2): the median of the neighbours'
+    predictions (N, 2), their spread (N,) (largest distance from the median) and the index of the
+    nearest coarser match (N,). A neighbour predicts (``model``, see :class:`PairOptions`):
+
+    - ``"displacement"``: ``u1 + coarse_u2 - coarse_u1``;
+    - ``"affine"``: ``coarse_u2 + A (u1 - coarse_u1)`` with its LSM affine map ``coarse_A (M, 2, 2)``;
+    - ``"depth"``: the point of ``u1``'s epipolar line at the neighbour's inverse depth under ``pose``
+      (cam2_from_cam1 of the undistorted ``camera1``, ``camera2``; the rotation's share of the motion,
+      which is the same at every depth, is then exact).
+    """
     k = min(k, len(coarse_u1))
     _, nn = cKDTree(coarse_u1).query(u1, k=k)
     nn = nn.reshape(len(u1), k)
-    disp = (coarse_u2 - coarse_u1)[nn]  # (N, k, 2)
-    median = np.median(disp, axis=1)
-    spread = np.linalg.norm(disp - median[:, None], axis=2).max(axis=1)
+    offset = u1[:, None, :] - coarse_u1[nn]  # (N, k, 2)
+    if model == "affine":
+        pred = coarse_u2[nn] + np.einsum("nkij,nkj->nki", coarse_A[nn], offset)
+    elif model == "depth":
+        K1i = np.linalg.inv(camera1.K)
+        K2 = camera2.K
+        norm = lambda u, Ki: u @ Ki[:2, :2].T + Ki[:2, 2]  # noqa: E731  undistorted pixels -> normalized
+        rho = _inverse_depths(norm(coarse_u1, K1i), norm(coarse_u2, np.linalg.inv(K2)), pose)
+        a = homogeneous(norm(u1, K1i)) @ pose.rotation.T  # (N, 3)
+        X = a[:, None, :] + rho[nn][:, :, None] * pose.translation  # (N, k, 3)
+        z = np.where(X[..., 2:] > 1e-9, X[..., 2:], np.nan)
+        pred = (X[..., :2] / z) @ K2[:2, :2].T + K2[:2, 2]
+        bad = ~np.isfinite(pred).all(axis=2)
+        pred = np.where(bad[..., None], coarse_u2[nn] + offset, pred)  # behind camera 2: the displacement
+    else:
+        pred = coarse_u2[nn] + offset
+    median = np.median(pred, axis=1)
+    spread = np.linalg.norm(pred - median[:, None], axis=2).max(axis=1)
     return median, spread, nn[:, 0]
+
+
+def _descriptor_sets(f1: ImageFeatures, f2: ImageFeatures, level: int, options: PairOptions) -> dict:
+    """The descriptors and validity masks of both images for :func:`match_all` / :func:`match_guided`
+    in the frames of ``options.frames`` (keyword arguments besides ``valid1``, ``valid2``)."""
+    size = options.patch_size
+    if options.frames == "axis":
+        d1, v1 = f1.descriptors(level, size, "axis")
+        d2, v2 = f2.descriptors(level, size, "axis")
+        return {"desc1": d1, "desc2": d2, "valid1": v1, "valid2": v2, "half_turn": False}
+    d1, v1 = f1.descriptors(level, size)
+    d2, v2 = f2.descriptors(level, size)
+    out = {"desc1": d1, "desc2": d2, "valid1": v1, "valid2": v2, "half_turn": options.half_turn}
+    if options.frames == "both":
+        out.update(axis1=f1.descriptors(level, size, "axis")[0], axis2=f2.descriptors(level, size, "axis")[0])
+    return out
+
+
+def _start_affine(f1: ImageFeatures, f2: ImageFeatures, level: int, m, options: PairOptions) -> np.ndarray:
+    """LSM start ``A`` (M, 2, 2) of correlation matches ``m`` from the frames their CCC came from."""
+    if options.frames == "axis":
+        return np.broadcast_to(np.eye(2), (len(m.i1), 2, 2)).copy()
+    return initial_affine(f1.points[level].orientation[m.i1], f2.points[level].orientation[m.i2], m.flipped,
+                          axis=m.axis)
+
+
+def _line_positions(predicted: np.ndarray, lines: np.ndarray, radius: np.ndarray,
+                    step: float) -> tuple[np.ndarray, np.ndarray]:
+    """Positions every ``step`` pixels along the (normalized) lines ``lines[i]`` within ``radius[i]``
+    of ``predicted[i]`` (centred on its foot on the line): owner (M,) and positions (M, 2)."""
+    n = lines[:, :2]
+    dist = np.einsum("nk,nk->n", n, predicted) + lines[:, 2]
+    foot = predicted - dist[:, None] * n
+    direction = np.stack([-n[:, 1], n[:, 0]], axis=1)
+    half = np.sqrt(np.maximum(radius**2 - dist**2, 0.0))  # half chord of the window on the line
+    top = int(np.floor(half.max() / step)) if len(half) else 0
+    t = np.arange(-top, top + 1) * step
+    inside = np.abs(t)[None, :] <= half[:, None]
+    owner = np.nonzero(inside)[0]
+    pos = foot[owner] + t[np.nonzero(inside)[1], None] * direction[owner]
+    return owner, pos
+
+
+def _search_level(f1: ImageFeatures, f2: ImageFeatures, level: int, candidates: np.ndarray,
+                  predicted: np.ndarray, lines: np.ndarray, radius: np.ndarray, A: np.ndarray, c2: Camera,
+                  options: PairOptions) -> tuple[_LevelMatches, dict]:
+    """The search along the epipolar lines for the image-1 points ``candidates`` (indices on ``level``):
+    positions on each point's line (undistorted pixels of camera ``c2``) within ``radius`` of its
+    predicted position, correlation through the affine maps ``A`` (N, 2, 2, of all points), LSM."""
+    p1 = f1.points[level]
+    info: dict = {"searched": int(len(candidates))}
+    if len(candidates) == 0:
+        return _empty_level(level), info
+    nl = lines[candidates] / np.linalg.norm(lines[candidates, :2], axis=1, keepdims=True)
+    owner, pos = _line_positions(predicted[candidates], nl, radius[candidates], options.search_step)
+    if c2.has_distortion:  # the lines are straight in undistorted pixels: back to the image's pixels
+        pos = c2.img_from_normalized(c2.undistorted().cam_from_img(pos))
+    d1, v1 = f1.descriptors(level, options.patch_size, "axis")
+    found = match_positions(d1[candidates], f2.pyramid[level], owner, pos, A[candidates], size=options.patch_size,
+                            min_ccc=options.search_min_ccc, valid1=v1[candidates])
+    sel = np.flatnonzero(found.found)
+    info["correlated"] = int(len(sel))
+    i1 = candidates[sel]
+    res = least_squares_match(f1.pyramid[level], f2.pyramid[level], p1.xy[i1], found.xy2[sel], A[i1],
+                              _level_lsm(options, level))
+    matches = _LevelMatches.from_lsm(level, i1, np.full(len(i1), -1, np.intp), p1.xy[i1], res)
+    info["lsm_ok"] = len(matches)
+    return matches, info
+
+
+def _carry(f1: ImageFeatures, f2: ImageFeatures, prev: _LevelMatches, level: int,
+           options: PairOptions) -> _LevelMatches:
+    """The matches ``prev`` of a coarser level carried to ``level`` and refined there by LSM (the
+    template centred on the carried image-1 point; they keep their points and levels)."""
+    x1 = level_to_level(prev.x1, prev.level, level)
+    res = least_squares_match(f1.pyramid[level], f2.pyramid[level], x1, level_to_level(prev.x2, prev.level, level),
+                              prev.A, _level_lsm(options, level))
+    return _LevelMatches.from_lsm(level, prev.i1, prev.i2, x1, res, prev.src)
+
+
+def _empty_level(level: int) -> _LevelMatches:
+    z = np.zeros(0)
+    idx = np.zeros(0, np.intp)
+    return _LevelMatches(level, idx, idx.copy(), np.zeros((0, 2)), np.zeros((0, 2)), np.zeros((0, 2, 2)),
+                         np.zeros((0, 2, 2)), z, z.copy())
 
 
 def _guided_level(f1: ImageFeatures, f2: ImageFeatures, level: int, prev: _LevelMatches, prev_result: TwoViewResult,
                   cams1: list[Camera], cams2: list[Camera], options: PairOptions) -> tuple[_LevelMatches, dict]:
-    """Guided correlation + LSM on ``level`` from the inlier matches ``prev`` of the next coarser level."""
+    """Guided correlation + LSM on ``level`` from the inlier matches ``prev`` of the next coarser level
+    (or of the same level, when it is matched again)."""
     p1, p2 = f1.points[level], f2.points[level]
     info: dict = {"points": [len(p1), len(p2)]}
     c1, c2 = cams1[level], cams2[level]
     u1, u2 = c1.undistort_points(p1.xy), c2.undistort_points(p2.xy)
     ok1, ok2 = np.isfinite(u1).all(axis=1), np.isfinite(u2).all(axis=1)
     u1, u2 = np.where(ok1[:, None], u1, 0.0), np.where(ok2[:, None], u2, 0.0)
-    d1, v1 = f1.descriptors(level, options.patch_size)
-    d2, v2 = f2.descriptors(level, options.patch_size)
-    v1, v2 = v1 & ok1, v2 & ok2
+    sets = _descriptor_sets(f1, f2, level, options)
+    v1, v2 = sets.pop("valid1") & ok1, sets.pop("valid2") & ok2
     if level > options.finest_level and options.guide_max_points is not None:  # points are strongest first
         v1 = v1 & (np.arange(len(v1)) < options.guide_max_points)
         v2 = v2 & (np.arange(len(v2)) < options.guide_max_points)
@@ -414,22 +673,49 @@ def _guided_level(f1: ImageFeatures, f2: ImageFeatures, level: int, prev: _Level
     good = np.isfinite(cu1).all(axis=1) & np.isfinite(cu2).all(axis=1)
     cu1, cu2 = cu1[good], cu2[good]
     coarse_A = prev.A[good]
-    median, spread, nearest = _neighbour_prior(u1, cu1, cu2, max(options.window_neighbors, 1))
+    predicted, spread, nearest = _neighbour_prior(u1, cu1, cu2, coarse_A, max(options.window_neighbors, 1),
+                                                  options.window_model, prev_result.essential_pose, c1, c2)
     if options.window_neighbors > 0:
-        radius = options.window_px
-        if v1.any():
-            radius += options.window_spread * float(np.quantile(spread[v1], WINDOW_SPREAD_QUANTILE))
-        guide.update(predicted=u1 + median, radius=radius)
-        info["window_px"] = round(radius, 3)
+        if options.window_per_point:
+            radius = options.window_px + options.window_spread * spread
+            if v1.any():
+                info["window_px"] = [round(float(q), 3) for q in np.quantile(radius[v1], [0.5, WINDOW_SPREAD_QUANTILE])]
+        else:
+            radius = options.window_px
+            if v1.any():
+                radius += options.window_spread * float(np.quantile(spread[v1], WINDOW_SPREAD_QUANTILE))
+            info["window_px"] = round(radius, 3)
+        guide.update(predicted=predicted, radius=radius)
     t0 = time.perf_counter()
-    m = match_guided(d1, d2, u2, valid1=v1, valid2=v2, min_ccc=options.min_ccc, half_turn=options.half_turn, **guide)
+    m = match_guided(sets.pop("desc1"), sets.pop("desc2"), u2, valid1=v1, valid2=v2, min_ccc=options.min_ccc, **sets,
+                     **guide)
     info["correlated"] = len(m.i1)
     info["seconds_correlation"] = round(time.perf_counter() - t0, 4)
     t0 = time.perf_counter()
-    matches = _lsm_check(f1, f2, level, m.i1, m.i2, coarse_A[nearest[m.i1]], options)
-    info["lsm_ok"] = len(matches.i1)
+    A_prior = coarse_A[nearest]  # (N, 2, 2) the affine part of each point's nearest coarser match
+    matches = _lsm_check(f1, f2, level, m.i1, m.i2, A_prior[m.i1], _level_lsm(options, level))
+    info["lsm_ok"] = len(matches)
     info["seconds_lsm"] = round(time.perf_counter() - t0, 4)
-    return matches, info
+    search_below = options.search_below_finest if level == options.finest_level else options.search_below
+    if len(matches) < search_below and options.window_neighbors > 0:
+        t0 = time.perf_counter()
+        todo = v1.copy()
+        todo[matches.i1] = False
+        found, search = _search_level(f1, f2, level, np.flatnonzero(todo), predicted, lines,
+                                      np.broadcast_to(guide["radius"], (len(u1),)), A_prior, c2, options)
+        info["search"] = search
+        info["seconds_search"] = round(time.perf_counter() - t0, 4)
+        matches = _LevelMatches.concatenate(level, [matches, found])
+        if level == options.finest_level and prev.level > level:
+            t0 = time.perf_counter()
+            carried = _carry(f1, f2, prev, level, options)
+            info["carried"] = {"candidates": len(prev), "lsm_ok": len(carried),
+                               "seconds": round(time.perf_counter() - t0, 4)}
+            matches = _LevelMatches.concatenate(level, [matches, carried])
+    unique = _unique(matches, options.unique_px)
+    if len(unique) < len(matches):
+        info["matched_twice"] = len(matches) - len(unique)
+    return unique, info
 
 
 def _start_level(f1: ImageFeatures, f2: ImageFeatures, options: PairOptions) -> int | None:
@@ -448,27 +734,27 @@ def _start_matches(f1: ImageFeatures, f2: ImageFeatures, level: int,
     """All-against-all correlation + LSM on the start level."""
     p1, p2 = f1.points[level], f2.points[level]
     info: dict = {"points": [len(p1), len(p2)]}
-    d1, v1 = f1.descriptors(level, options.patch_size)
-    d2, v2 = f2.descriptors(level, options.patch_size)
+    sets = _descriptor_sets(f1, f2, level, options)
     t0 = time.perf_counter()
-    m = match_all(d1, d2, v1, v2, min_ccc=options.min_ccc, half_turn=options.half_turn)
+    m = match_all(min_ccc=options.min_ccc, **sets)
     info["correlated"] = len(m.i1)
     info["seconds_correlation"] = round(time.perf_counter() - t0, 4)
     t0 = time.perf_counter()
-    A0 = initial_affine(p1.orientation[m.i1], p2.orientation[m.i2], m.flipped)
-    matches = _lsm_check(f1, f2, level, m.i1, m.i2, A0, options)
-    info["lsm_ok"] = len(matches.i1)
+    A0 = _start_affine(f1, f2, level, m, options)
+    lsm = options.start_lsm if options.rematch_start else _level_lsm(options, level)
+    matches = _unique(_lsm_check(f1, f2, level, m.i1, m.i2, A0, lsm), options.unique_px)
+    info["lsm_ok"] = len(matches)
     info["seconds_lsm"] = round(time.perf_counter() - t0, 4)
     return matches, info
 
 
-def _why_not_oriented(result: TwoViewResult | None, n_matches: int, options: PairOptions) -> str:
+def _why_not_oriented(result: TwoViewResult | None, n_matches: int, min_matches: int) -> str:
     """Why a level's orientation is not used (``result`` from :func:`_orient` on ``n_matches``)."""
     if result is None:
-        return f"{n_matches} LSM matches, fewer than min_matches = {options.min_matches}"
+        return f"{n_matches} LSM matches, fewer than {min_matches}"
     if not result.success:
         return result.message
-    return f"{result.num_inliers} inliers, fewer than min_matches = {options.min_matches}"
+    return f"{result.num_inliers} inliers, fewer than {min_matches}"
 
 
 def _record_orientation(info: dict, result: TwoViewResult | None, t0: float) -> None:
@@ -479,9 +765,13 @@ def _record_orientation(info: dict, result: TwoViewResult | None, t0: float) -> 
     info.update(decision=result.decision, inliers=result.num_inliers, sampson_rms_px=round(result.sampson_rms_px, 4))
 
 
-def _start_attempt(f1: ImageFeatures, f2: ImageFeatures, level: int, camera1: Camera, camera2: Camera,
-                   options: PairOptions, rng: np.random.Generator, report: dict):
-    """Match and orient ``level`` without guidance (cameras of that level); the level's record is
+def _oriented(result: TwoViewResult | None, min_matches: int) -> bool:
+    return result is not None and result.success and result.num_inliers >= min_matches
+
+
+def _start_seed(f1: ImageFeatures, f2: ImageFeatures, level: int, cams1: list[Camera], cams2: list[Camera],
+                options: PairOptions, rng: np.random.Generator, report: dict):
+    """Match ``level`` all against all and orient it (cameras of that level); the level's record is
     appended to ``report["levels"]``.
 
     Returns
@@ -497,17 +787,89 @@ def _start_attempt(f1: ImageFeatures, f2: ImageFeatures, level: int, camera1: Ca
     matches, info = _start_matches(f1, f2, level, options)
     info = {"level": level, "guided": False, **info}
     report["levels"].append(info)
+    return (matches, *_seed_orientation(matches, cams1[level], cams2[level], options, rng, info,
+                                        f"the start level {level}"))
+
+
+def _seed_orientation(matches: _LevelMatches, camera1: Camera, camera2: Camera, options: PairOptions,
+                      rng: np.random.Generator, info: dict, what: str):
+    """The first orientation of the start matches ``matches``: (result, why), recorded in ``info``."""
     t0 = time.perf_counter()
-    result = _orient(matches.x1, matches.x2, camera1, camera2, options, rng)
+    need = options.start_min_matches if options.rematch_start else options.min_matches
+    result = _orient(matches.x1, matches.x2, camera1, camera2, options, rng, need)
     _record_orientation(info, result, t0)
-    if result is None or not result.success or result.num_inliers < options.min_matches:
-        why = _why_not_oriented(result, len(matches.x1), options)
-        log.info("match_pair: no orientation on the start level %d (%s)", level, why)
-        return matches, result, f"no orientation on the start level {level}: {why}"
-    return matches, result, ""
+    if not _oriented(result, need):
+        why = _why_not_oriented(result, len(matches.x1), need)
+        log.info("match_pair: no orientation on %s (%s)", what, why)
+        return result, f"no orientation on {what}: {why}"
+    return result, ""
 
 
-# --------------------------------------------------------------------------- the pair
+def _start_again(f1: ImageFeatures, f2: ImageFeatures, seed: _LevelMatches, seed_result: TwoViewResult,
+                 cams1: list[Camera], cams2: list[Camera], options: PairOptions, rng: np.random.Generator,
+                 report: dict, what: str):
+    """The start level matched again, guided by the orientation ``seed_result`` of its matches
+    ``seed``, and oriented again; returns (matches, result, why) as :func:`_start_seed`."""
+    level = seed.level
+    t_level = time.perf_counter()
+    again, info = _guided_level(f1, f2, level, seed.subset(seed_result.inlier_mask), seed_result, cams1, cams2,
+                                options)
+    info = {"level": level, "guided": True, "again": True, **info}
+    report["levels"].append(info)
+    t0 = time.perf_counter()
+    result = _orient(again.x1, again.x2, cams1[level], cams2[level], options, rng)
+    _record_orientation(info, result, t0)
+    info["seconds"] = round(time.perf_counter() - t_level, 4)
+    if not _oriented(result, options.min_matches):
+        why = _why_not_oriented(result, len(again.x1), options.min_matches)
+        log.info("match_pair: no orientation on %s matched again (%s)", what, why)
+        return again, result, f"no orientation on {what} matched again: {why}"
+    return again, result, ""
+
+
+def _pooled(seeds: list[_LevelMatches], level: int) -> _LevelMatches:
+    """The start matches of several levels on ``level`` (their points keep their levels, ``src``)."""
+    parts = [_LevelMatches(level, m.i1, m.i2, level_to_level(m.x1, m.level, level),
+                           level_to_level(m.x2, m.level, level), m.A, m.cov * 4.0 ** (m.level - level), m.ccc,
+                           m.sigma * 2.0 ** (m.level - level), m.src)
+             for m in seeds]
+    return _LevelMatches.concatenate(level, parts)
+
+
+def _start(f1: ImageFeatures, f2: ImageFeatures, start: int, cams1: list[Camera], cams2: list[Camera],
+           options: PairOptions, rng: np.random.Generator, report: dict):
+    """The start: each of ``start_attempts`` levels from ``start`` down (all against all, first
+    orientation, matched again), then the start matches of all the attempted levels together on the
+    finest of them (with ``rematch_start``). Returns (matches, result, why) of the start level,
+    ``report["start_level"]`` set on success."""
+    seeds, reasons, result = [], [], None
+    for level in range(start, max(start - options.start_attempts, options.finest_level - 1), -1):
+        seed, result, why = _start_seed(f1, f2, level, cams1, cams2, options, rng, report)
+        if not why and options.rematch_start:
+            matches, result, why = _start_again(f1, f2, seed, result, cams1, cams2, options, rng, report,
+                                                f"the start level {level}")
+        elif not why:
+            matches = seed
+        if not why:
+            report["start_level"] = level
+            return matches, result, ""
+        reasons.append(why)
+        if seed is not None and len(seed):
+            seeds.append(seed)
+    if len(seeds) >= 2 and options.rematch_start:
+        level = seeds[-1].level
+        pooled = _pooled(seeds, level)
+        info = {"level": level, "guided": False, "pooled": [m.level for m in seeds], "lsm_ok": len(pooled)}
+        report["levels"].append(info)
+        what = f"the start levels {[m.level for m in seeds]} together"
+        result, why = _seed_orientation(pooled, cams1[level], cams2[level], options, rng, info, what)
+        if not why:
+            matches, result, why = _start_again(f1, f2, pooled, result, cams1, cams2, options, rng, report, what)
+            if not why:
+                report["start_level"] = level
+                return matches, result, ""
+        reasons.append(why)
+    return None, result, "; ".join(reasons)
 
 
 def _check_camera(name: str, camera, features: ImageFeatures) -> None:
@@ -553,15 +915,10 @@ def match_pair(features1: ImageFeatures, features2: ImageFeatures, camera1: Came
         return done(PairMatches.failed(report, f"finest_level {opt.finest_level} is above the pyramids' common levels"))
     cams1 = [camera1.scaled(0.5**lv) for lv in range(start + 1)]
     cams2 = [camera2.scaled(0.5**lv) for lv in range(start + 1)]
-    why = ""
-    for attempt in range(start, max(start - opt.start_attempts, opt.finest_level - 1), -1):
-        matches, result, why = _start_attempt(features1, features2, attempt, cams1[attempt], cams2[attempt], opt, rng,
-                                              report)
-        if not why:
-            break
+    matches, result, why = _start(features1, features2, start, cams1, cams2, opt, rng, report)
     if why:
         return done(PairMatches.failed(report, why, result))
-    start = report["start_level"] = attempt
+    start = report["start_level"]
     last_all, last_result = matches, result
     last = matches.subset(result.inlier_mask)
 
@@ -575,7 +932,7 @@ def match_pair(features1: ImageFeatures, features2: ImageFeatures, camera1: Came
         _record_orientation(info, result, t0)
         info["seconds"] = round(time.perf_counter() - t_level, 4)
         if result is None or not result.success or result.num_inliers < opt.min_matches:
-            info["stopped"] = _why_not_oriented(result, len(matches.x1), opt)
+            info["stopped"] = _why_not_oriented(result, len(matches.x1), opt.min_matches)
             log.info("match_pair: descent stopped on level %d (%s); level %d is the last matched", level,
                      info["stopped"], last.level)
             break
@@ -634,11 +991,11 @@ def _finish(f1: ImageFeatures, f2: ImageFeatures, last_all: _LevelMatches, last_
         result = _orient(x1, x2, camera1, camera2, options, rng)
         _record_orientation(report["final"], result, t1)
         if result is None or not result.success:
-            why = _why_not_oriented(result, len(x1), options)
+            why = _why_not_oriented(result, len(x1), options.min_matches)
             return PairMatches.failed(report, f"no orientation on level 0: {why}", result)
     report["final"].update(two_view=result.report())
     inl = result.inlier_mask
-    level = np.full(int(inl.sum()), last.level, dtype=np.intp)
+    level = last.src[keep][inl]
     report["matches"] = int(inl.sum())
     return PairMatches(x1[inl], x2[inl], cov[inl], ccc[inl], sigma[inl], last.i1[keep][inl], last.i2[keep][inl], level,
                        result, report)

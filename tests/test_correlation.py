@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 
@@ -11,6 +12,7 @@ from matching.correlation import (
     initial_affine,
     match_all,
     match_guided,
+    match_positions,
     normalize_patches,
 )
 from matching.lsm import least_squares_match
@@ -268,3 +270,136 @@ def test_empty_inputs_and_argument_checks():
         match_guided(d, d, np.zeros((4, 2)), predicted=np.zeros((4, 2)))
     with pytest.raises(ValueError, match="lines"):
         match_guided(d, d, np.zeros((4, 2)), lines=np.zeros((4, 3)), band=1.0)
+
+
+# --------------------------------------------------------------------------- axis-aligned frames
+
+
+def test_axis_aligned_frames_match_where_the_orientations_are_unreliable():
+    """Image 2 = image 1 turned by 3 degrees; the points' orientations are noise (as for nearly round
+    structure tensors): the rotation-normalized patches fail, the axis-aligned variant matches."""
+    rng = np.random.default_rng(60)
+    shape = (200, 200)
+    hi = texture(rng, shape)
+    M = rotation(np.radians(3.0))
+    t = np.array([100.0, 100.0]) - M @ [100.0, 100.0] + [1.3, -0.6]
+    im1 = render(hi, np.eye(2), np.zeros(2), shape) + rng.normal(0, NOISE, shape)
+    im2 = render(hi, M, t, shape) + rng.normal(0, NOISE, shape)
+    x1 = rng.uniform(30, 170, (120, 2))
+    x2 = x1 @ M.T + t
+    theta1, theta2 = rng.uniform(-np.pi, np.pi, (2, len(x1)))
+    d1, ok1 = descriptors(im1, x1, theta1)
+    d2, ok2 = descriptors(im2, x2, theta2)
+    a1, _ = descriptors(im1, x1, None)
+    a2, _ = descriptors(im2, x2, None)
+    oriented = match_all(d1, d2, ok1, ok2)
+    assert np.mean(oriented.i1 == oriented.i2) * len(oriented.i1) < 0.3 * len(x1)
+    both = match_all(d1, d2, ok1, ok2, axis1=a1, axis2=a2)
+    right = both.i1 == both.i2
+    assert right.sum() >= 0.9 * len(x1) and both.axis[right].mean() > 0.9
+    assert not (both.axis & both.flipped).any()
+    # the same through the guided matcher, and the axis frame's LSM start is the identity
+    guided = match_guided(d1, d2, x2, predicted=x2 + 2.0, radius=15.0, valid1=ok1, valid2=ok2, axis1=a1, axis2=a2)
+    assert (guided.i1 == guided.i2).sum() >= 0.9 * len(x1)
+    A0 = initial_affine(theta1[both.i1], theta2[both.i2], both.flipped, axis=both.axis)
+    np.testing.assert_allclose(A0[both.axis], np.broadcast_to(np.eye(2), A0[both.axis].shape))
+    res = least_squares_match(im1, im2, x1[both.i1[right]], np.rint(x2[both.i2[right]]), A0[right])
+    assert res.success.mean() > 0.95 and np.abs(res.x2 - x2[both.i1[right]])[res.success].max() < 0.1
+    with pytest.raises(ValueError, match="axis1, axis2"):
+        match_all(d1, d2, axis1=a1)
+
+
+def test_guided_search_with_a_radius_per_point():
+    rng = np.random.default_rng(31)
+    d1, d2, perm = synthetic_descriptors(rng)
+    xy2 = rng.uniform(0, 200, (len(d2), 2))
+    predicted = rng.uniform(0, 200, (len(d1), 2))
+    predicted[:45] = xy2[perm] + rng.normal(0, 3, (45, 2))
+    radius = rng.uniform(5.0, 40.0, len(d1))
+    mask = np.linalg.norm(predicted[:, None] - xy2[None], axis=2) <= radius[:, None]
+    m = match_guided(d1, d2, xy2, predicted=predicted, radius=radius)
+    assert as_set(m) == reference_matches(score_matrix(d1, d2, True, mask=mask), 0.5, None)
+    assert (np.linalg.norm(xy2[m.i2] - predicted[m.i1], axis=1) <= radius[m.i1]).all() and len(m.i1) >= 30
+    with pytest.raises(ValueError, match="radius"):
+        match_guided(d1, d2, xy2, predicted=predicted, radius=radius[:5])
+
+
+# --------------------------------------------------------------------------- search at positions
+
+
+@pytest.fixture(scope="module")
+def foreshortened_pair():
+    """Image 2 = image 1 compressed to 0.6 along a direction at 20 degrees and sheared (as a slanted
+    plane under a wide baseline), shifted by a sub-pixel amount."""
+    rng = np.random.default_rng(70)
+    shape = (220, 220)
+    hi = texture(rng, shape)
+    R = rotation(np.radians(20.0))
+    M = R @ np.diag([0.6, 1.0]) @ R.T @ np.array([[1.0, 0.15], [0.0, 1.0]])
+    t = np.array([110.0, 110.0]) - M @ [110.0, 110.0] + [0.3, 0.45]
+    im1 = render(hi, np.eye(2), np.zeros(2), shape) + rng.normal(0, NOISE, shape)
+    im2 = render(hi, M, t, shape) + rng.normal(0, NOISE, shape)
+    x1 = rng.uniform(60, 160, (100, 2))
+    return im1, im2, M, t, x1
+
+
+def test_search_at_positions_finds_the_foreshortened_partner(foreshortened_pair):
+    im1, im2, M, t, x1 = foreshortened_pair
+    x2 = x1 @ M.T + t
+    size = 15
+    d1, ok1 = descriptors(im1, x1, None)
+    # candidates: every pixel of a 41-pixel segment through the true position (on a line of direction
+    # (cos 30, sin 30)), none of them exactly on it
+    direction = np.array([np.cos(np.radians(30.0)), np.sin(np.radians(30.0))])
+    steps = np.arange(-20, 21) + 0.3
+    owner = np.repeat(np.arange(len(x1)), len(steps))
+    positions = (x2[:, None, :] + steps[None, :, None] * direction).reshape(-1, 2)
+    A = np.broadcast_to(M, (len(x1), 2, 2))
+    found = match_positions(d1, im2, owner, positions, A, size=size, valid1=ok1)
+    assert found.found.all() and np.median(found.ccc) > 0.9
+    err = np.linalg.norm(found.xy2 - x2, axis=1)
+    np.testing.assert_allclose(err, 0.3, atol=1e-9)  # the candidate next to the truth, every time
+    # it is the brute-force best: the patch of image 2 sampled through A, correlated with the template
+    k = 7
+    own = owner == k
+    patches = np.stack([cv2.remap(im2.astype(np.float32), *(q[:, None] + A[k] @ offsets(size)).astype(np.float32),
+                                  cv2.INTER_LINEAR).ravel() for q in positions[own]])
+    dd, _ = normalize_patches(patches.reshape(-1, size, size))
+    assert found.ccc[k] == pytest.approx((dd @ d1[k]).max(), abs=1e-5)
+    # without the affine map the foreshortened patches correlate worse and are often missed
+    plain = match_positions(d1, im2, owner, positions, size=size, valid1=ok1)
+    assert np.median(plain.ccc) < np.median(found.ccc) - 0.1
+    assert (np.linalg.norm(plain.xy2 - x2, axis=1) < 1.0).mean() < (err < 1.0).mean()
+    # LSM from the found position and A converges to the truth
+    res = least_squares_match(im1, im2, x1, found.xy2, A)
+    lsm_err = np.linalg.norm(res.x2 - x2, axis=1)[res.success]
+    assert res.success.mean() > 0.95 and np.median(lsm_err) < 0.02 and lsm_err.max() < 0.1
+
+
+def offsets(size: int) -> np.ndarray:
+    """(2, size*size) patch offsets (u, v) in the row-major order of :func:`extract_patches`."""
+    r = size // 2
+    uu, vv = np.meshgrid(np.arange(-r, r + 1.0), np.arange(-r, r + 1.0))
+    return np.stack([uu.ravel(), vv.ravel()])
+
+
+def test_search_at_positions_edge_cases():
+    rng = np.random.default_rng(80)
+    img = texture(rng, (60, 60))
+    d1, ok1 = descriptors(img, np.array([[30.0, 30.0], [20.0, 25.0]]), None)
+    # a position whose patch leaves the image is not used; a point without usable positions is not found
+    r = match_positions(d1, img, np.array([0, 0, 1]), np.array([[30.0, 30.0], [2.0, 30.0], [58.0, 2.0]]), size=15)
+    assert r.found.tolist() == [True, False] and r.ccc[0] == pytest.approx(1.0, abs=1e-5) and r.ccc[1] == -np.inf
+    np.testing.assert_allclose(r.xy2[0], [30.0, 30.0])
+    # a larger affine map needs more room: the same position is outside with A = 2 I
+    far = match_positions(d1, img, np.array([0]), np.array([[12.0, 30.0]]), np.broadcast_to(2 * np.eye(2), (2, 2, 2)),
+                          size=15)
+    assert not far.found.any()
+    empty = match_positions(d1, img, np.zeros(0, int), np.zeros((0, 2)), size=15)
+    assert not empty.found.any()
+    with pytest.raises(ValueError, match="owner"):
+        match_positions(d1, img, np.array([2]), np.zeros((1, 2)), size=15)
+    with pytest.raises(ValueError, match="desc1"):
+        match_positions(d1, img, np.array([0]), np.zeros((1, 2)), size=11)
+    with pytest.raises(ValueError, match="affine"):
+        match_positions(d1, img, np.array([0]), np.zeros((1, 2)), np.eye(2), size=15)

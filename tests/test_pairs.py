@@ -2,13 +2,17 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
+from pathlib import Path
 
 import numpy as np
 import pytest
 
+import matching.pairs as pairs_module
 from matching.foerstner import Points
+from matching.image_io import load_image
 from matching.pairs import FeatureOptions, ImageFeatures, PairMatches, PairOptions, match_pair, prepare_image
 from matching.pyramid import level_to_level
 from matching.synthetic_images import apply_transform, make_pair, make_texture, pixel_grid, similarity_transform
@@ -65,10 +69,12 @@ def test_plane_matches_follow_the_homography(plane_pair, plane_matches):
 def test_plane_report_goes_down_the_pyramid(plane_matches):
     report = plane_matches.report
     levels = [d["level"] for d in report["levels"]]
-    assert report["start_level"] == 1 and levels == [1, 0]
-    assert [d["guided"] for d in report["levels"]] == [False, True]
-    guided = report["levels"][1]
-    assert guided["band_px"] >= OPTIONS.band_px and guided["window_px"] >= OPTIONS.window_px
+    # the start level all against all, then again guided by that orientation, then level 0 guided
+    assert report["start_level"] == 1 and levels == [1, 1, 0]
+    assert [d["guided"] for d in report["levels"]] == [False, True, True]
+    assert report["levels"][1]["again"] and report["levels"][1]["inliers"] > report["levels"][0]["inliers"]
+    guided = report["levels"][2]
+    assert guided["band_px"] >= OPTIONS.band_px and min(guided["window_px"]) >= OPTIONS.window_px
     assert report["last_level"] == 0 and report["matches"] == len(plane_matches)
     assert plane_matches.two_view.decision == "planar"  # GRIC sees the plane
     json.dumps(report)  # JSON-ready
@@ -80,10 +86,13 @@ def test_indices_point_at_the_foerstner_points(plane_pair, plane_matches):
     for lv in np.unique(m.level):
         sel = m.level == lv
         np.testing.assert_allclose(level_to_level(f1.points[lv].xy[m.index1[sel]], lv, 0), m.x1[sel], atol=1e-9)
-        # the LSM position in image 2 stays near the Förstner point it started from
+        # the LSM position in image 2 stays near the Förstner point it started from (-1: found by the search)
+        sel &= m.index2 >= 0
         near = np.linalg.norm(level_to_level(f2.points[lv].xy[m.index2[sel]], lv, 0) - m.x2[sel], axis=1)
         assert np.median(near) < 0.5
-    assert len(np.unique(m.index1)) == len(m) and len(np.unique(m.index2)) == len(m)
+    assert (m.index2 >= -1).all() and (m.index2 >= 0).mean() > 0.5
+    points2 = m.index2[m.index2 >= 0]
+    assert len(np.unique(m.index1)) == len(m) and len(np.unique(points2)) == len(points2)
 
 
 def test_tracking_from_a_coarser_level(plane_pair):
@@ -91,10 +100,13 @@ def test_tracking_from_a_coarser_level(plane_pair):
     f1, f2, H = plane_pair
     m = match_pair(f1, f2, CAMERA, CAMERA, PairOptions(start_min_points=30, finest_level=1), np.random.default_rng(0))
     assert m.report["final"]["tracked"] and m.report["last_level"] == 1
-    assert 80 <= len(m) <= 400 and (m.level == 1).all()
+    # level 1 had few matches: the level-2 matches were carried to it as well
+    assert 80 <= len(m) <= 400 and (m.level == 1).sum() >= 80 and set(np.unique(m.level)) <= {1, 2}
     dist = np.linalg.norm(m.x2 - apply_transform(H, m.x1), axis=1)
     assert np.median(dist) < 0.03 and np.quantile(dist, 0.95) < 0.1
-    np.testing.assert_allclose(level_to_level(f1.points[1].xy[m.index1], 1, 0), m.x1, atol=1e-9)
+    for lv in (1, 2):
+        sel = m.level == lv
+        np.testing.assert_allclose(level_to_level(f1.points[lv].xy[m.index1[sel]], lv, 0), m.x1[sel], atol=1e-9)
 
 
 def test_a_failed_start_level_hands_over_to_the_next_finer(plane_pair):
@@ -109,11 +121,29 @@ def test_a_failed_start_level_hands_over_to_the_next_finer(plane_pair):
     m = match_pair(f1, f2_junk, CAMERA, CAMERA, PairOptions(start_min_points=20), np.random.default_rng(0))
     first = m.report["levels"][0]
     assert first["level"] == 2 and not first["guided"] and first.get("inliers", 0) < PairOptions().min_matches
-    assert m.report["start_level"] == 1 and [d["level"] for d in m.report["levels"][1:]] == [1, 0]
+    assert m.report["start_level"] == 1 and [d["level"] for d in m.report["levels"][1:]] == [1, 1, 0]
     assert len(m) >= 200
     assert np.median(np.linalg.norm(m.x2 - apply_transform(H, m.x1), axis=1)) < 0.03
     with_one_attempt = match_pair(f1, f2_junk, CAMERA, CAMERA, PairOptions(start_min_points=20, start_attempts=1))
     assert len(with_one_attempt) == 0 and "start level 2" in with_one_attempt.report["reason"]
+
+
+def test_pooled_seed_matches_are_carried_to_the_finest_level():
+    rng = np.random.default_rng(9)
+    seeds = []
+    for lv, n in ((2, 3), (1, 4)):
+        x1, x2 = rng.uniform(0, 50, (2, n, 2))
+        cov = np.broadcast_to(np.eye(2) * 0.01, (n, 2, 2)).copy()
+        A = np.broadcast_to(np.eye(2), (n, 2, 2))
+        seeds.append(pairs_module._LevelMatches(lv, np.arange(n), np.arange(n), x1, x2, A, cov, np.full(n, 0.9),
+                                                np.full(n, 0.1)))
+    pooled = pairs_module._pooled(seeds, 1)
+    assert pooled.level == 1 and len(pooled) == 7
+    np.testing.assert_allclose(pooled.x1[:3], level_to_level(seeds[0].x1, 2, 1))
+    np.testing.assert_allclose(pooled.x2[3:], seeds[1].x2)
+    np.testing.assert_allclose(pooled.cov[:3], 0.04 * np.eye(2)[None].repeat(3, 0))
+    np.testing.assert_allclose(pooled.sigma, [0.2] * 3 + [0.1] * 4)
+    assert pooled.i1.tolist() == [0, 1, 2, 0, 1, 2, 3] and pooled.src.tolist() == [2, 2, 2, 1, 1, 1, 1]
 
 
 # --------------------------------------------------------------------------- a fold of two planes: known E
@@ -143,6 +173,31 @@ def fold_pair(texture):
     image1 = image1 + rng.normal(0.0, sigma, image1.shape)
     image2 = image2 + rng.normal(0.0, sigma, image2.shape)
     return prepare_image(image1), prepare_image(image2), pose
+
+
+def test_search_along_the_epipolar_lines_gives_precise_matches(fold_pair):
+    """With ``search_below(_finest)`` above any level's count every guided level also searches along the
+    epipolar lines for the image-1 points without a partner: more matches, as precise."""
+    f1, f2, pose = fold_pair
+    plain = match_pair(f1, f2, CAMERA, CAMERA, OPTIONS, np.random.default_rng(1))
+    always = dataclasses.replace(OPTIONS, search_below=10**6, search_below_finest=10**6)
+    m = match_pair(f1, f2, CAMERA, CAMERA, always, np.random.default_rng(1))
+    searched = m.index2 == -1
+    assert searched.sum() >= 30 and len(m) > len(plain)
+    assert all("search" in d for d in m.report["levels"] if d["guided"])
+    level0 = m.report["levels"][-1]["search"]
+    assert 0 < level0["lsm_ok"] <= level0["correlated"] <= level0["searched"]
+    n1, n2 = CAMERA.cam_from_img(m.x1), CAMERA.cam_from_img(m.x2)
+    d = symmetric_epipolar_distance(essential_from_pose(pose), n1, n2, CAMERA.focal, CAMERA.focal)
+    assert np.median(d[searched]) < 0.02 and np.quantile(d[searched], 0.95) < 0.06
+    # no point of image 2 is matched twice
+    gap = np.linalg.norm(m.x2[:, None] - m.x2[None], axis=2) + np.eye(len(m)) * 1e9
+    assert gap.min() >= OPTIONS.unique_px
+    assert len(np.unique(m.level * 10**6 + m.index1)) == len(m)
+    # level 0 was short of matches: the level-1 matches were carried to it too, keeping their points
+    carried = m.level == 1
+    assert carried.sum() >= 20 and "carried" in m.report["levels"][-1]
+    np.testing.assert_allclose(level_to_level(f1.points[1].xy[m.index1[carried]], 1, 0), m.x1[carried], atol=1e-9)
 
 
 def test_fold_matches_satisfy_the_true_epipolar_geometry(fold_pair):
@@ -176,12 +231,21 @@ def test_blank_pair_gives_no_matches_and_a_logged_reason(caplog):
 
 
 def test_unrelated_images_give_no_matches(texture):
+    """Both start levels fail, then their seed matches together; the reason has all three."""
     other = make_texture((-60.0, -60.0, SIZE + 60.0, SIZE + 60.0), 11)
     grid = pixel_grid((SIZE, SIZE))
     f1 = prepare_image(texture.sample(grid).reshape(SIZE, SIZE))
     f2 = prepare_image(other.sample(grid).reshape(SIZE, SIZE))
     m = match_pair(f1, f2, CAMERA, CAMERA, OPTIONS, np.random.default_rng(0))
-    assert len(m) == 0 and "orientation" in m.report["reason"]
+    assert len(m) == 0 and "orientation" in m.report["reason"] and "start_level" not in m.report
+    levels = m.report["levels"]
+    seeds = [d for d in levels if not d["guided"] and "pooled" not in d]
+    assert [d["level"] for d in seeds] == [1, 0] and all(d["lsm_ok"] > 0 for d in seeds)
+    pooled = [d for d in levels if "pooled" in d]
+    assert len(pooled) == 1 and pooled[0]["pooled"] == [1, 0] and pooled[0]["level"] == 0
+    assert pooled[0]["lsm_ok"] == sum(d["lsm_ok"] for d in seeds)
+    reason = m.report["reason"]
+    assert "start level 1" in reason and "start level 0" in reason and "start levels [1, 0] together" in reason
 
 
 def test_same_seed_same_result(plane_pair, plane_matches):
@@ -198,6 +262,10 @@ def test_descriptors_are_cached(plane_pair):
     f1, _, _ = plane_pair
     d, v = f1.descriptors(0, 15)
     assert f1.descriptors(0, 15)[0] is d
+    a, _ = f1.descriptors(0, 15, "axis")
+    assert f1.descriptors(0, 15, "axis")[0] is a and not np.allclose(a, d)
+    with pytest.raises(ValueError, match="frame"):
+        f1.descriptors(0, 15, "tilted")
     assert d.shape == (len(f1.points[0]), 225) and v.dtype == bool
     np.testing.assert_allclose(np.linalg.norm(d[v], axis=1), 1.0, rtol=1e-12)
     with pytest.raises(ValueError, match="level"):
@@ -209,7 +277,13 @@ def test_descriptors_are_cached(plane_pair):
     [({"band_px": 0.0}, "band_px"), ({"patch_size": 14}, "patch_size"), ({"min_ccc": 1.5}, "min_ccc"),
      ({"start_min_points": 2}, "start_min_points"), ({"finest_level": -1}, "finest_level"),
      ({"window_neighbors": -1}, "window_neighbors"), ({"guide_max_points": 0}, "guide_max_points"),
-     ({"lsm": "fast"}, "lsm"), ({"two_view": None}, "two_view"), ({"half_turn": 1}, "half_turn")],
+     ({"lsm": "fast"}, "lsm"), ({"two_view": None}, "two_view"), ({"half_turn": 1}, "half_turn"),
+     ({"frames": "both_ways"}, "frames"), ({"window_model": "flow"}, "window_model"),
+     ({"window_per_point": "yes"}, "window_per_point"), ({"start_lsm": None}, "start_lsm"),
+     ({"start_min_matches": 4}, "start_min_matches"), ({"rematch_start": 0}, "rematch_start"),
+     ({"search_below": -1}, "search_below"), ({"search_below_finest": 0.5}, "search_below_finest"),
+     ({"search_step": 0.0}, "search_step"),
+     ({"search_min_ccc": 2.0}, "search_min_ccc"), ({"unique_px": -1.0}, "unique_px")],
 )
 def test_pair_options_are_validated(kwargs, field):
     with pytest.raises(ValueError, match=field):
@@ -228,3 +302,32 @@ def test_arguments_are_validated(plane_pair):
         ImageFeatures(f1.pyramid, f1.points[:-1])
     with pytest.raises(ValueError, match="gray"):
         prepare_image(np.zeros((4, 4, 3)))
+
+
+# --------------------------------------------------------------------------- a real wide-baseline pair
+
+MIDDLEBURY = Path("/work/shared/datasets/middlebury_templeSparseRing")
+
+
+@pytest.mark.skipif(not MIDDLEBURY.is_dir(), reason="the shared Middlebury data set is not here")
+def test_a_wide_baseline_pair_of_the_temple_ring():
+    """templeSR0004 | templeSR0005: 23 degrees apart, 640 x 480 (the pair gave 15 LSM matches on
+    the start level and no orientation before the search along the epipolar lines)."""
+    from sfm.geometry.camera import read_cameras_txt
+    from sfm.geometry.rigid import Rigid3 as R3
+
+    camera = next(iter(read_cameras_txt(MIDDLEBURY / "cameras.txt").values()))
+    poses = {}
+    for line in (MIDDLEBURY / "gt" / "images.txt").read_text().splitlines():
+        parts = line.split()
+        if len(parts) == 10 and parts[9] in ("templeSR0004.png", "templeSR0005.png"):
+            q = np.array(parts[1:5], float)
+            poses[parts[9]] = R3.from_quaternion(q, np.array(parts[5:8], float))
+    truth = poses["templeSR0005.png"] * poses["templeSR0004.png"].inverse()
+    f1, f2 = (prepare_image(load_image(MIDDLEBURY / "images" / n)) for n in ("templeSR0004.png", "templeSR0005.png"))
+    m = match_pair(f1, f2, camera, camera, PairOptions(), np.random.default_rng(0))
+    assert 30 <= len(m) <= 200 and (m.index2 == -1).sum() >= 10
+    n1, n2 = camera.cam_from_img(m.x1), camera.cam_from_img(m.x2)
+    d = symmetric_epipolar_distance(essential_from_pose(truth), n1, n2, camera.focal, camera.focal)
+    assert 0.05 < np.median(d) < 0.5 and (d > 2.0).mean() < 0.05
+    assert (m.sigma <= PairOptions().lsm_level0.max_sigma).all() and (m.ccc >= 0.8).all()
