@@ -5,6 +5,8 @@ from __future__ import annotations
 import json
 from concurrent.futures import ThreadPoolExecutor
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -231,8 +233,31 @@ def test_too_few_common_points_fail_with_a_reason():
 def test_missing_pair_fails_with_a_reason():
     scene = sequence_scene(6, n_cameras=3, outliers=0.0, n_points=300)
     t = triplet_inputs(sequence_from_scene(scene, offsets=(1,)))[0]
-    model = orient_triplet(t, OPTIONS)
+    model = orient_triplet(t, replace(OPTIONS, chain_fallback=False))
     assert not model.success and model.reason == "pair (0, 2): no correspondences given"
+    no_bc = TripletInput(t.images, t.cameras, t.keypoints, t.pair_ab, None, None)
+    model = orient_triplet(no_bc, OPTIONS)
+    assert not model.success and model.reason == "pair (0, 2): no correspondences given"
+
+
+@pytest.mark.parametrize("seed", [6, 7, 8])
+def test_camera_c_from_the_chained_pair_when_a_c_is_missing(seed):
+    """Without the pair (a, c) the triplet is rooted at b (pairs b-a, b-c), as accurate as from a-c."""
+    scene = sequence_scene(seed, n_cameras=3, outliers=0.03, n_points=600)
+    full = triplet_inputs(sequence_from_scene(scene))[0]
+    chained = TripletInput(full.images, full.cameras, full.keypoints, full.pair_ab, None, full.pair_bc)
+    truth = truth_in_gauge(scene, full.images)
+    errors = {}
+    for name, t in (("ac", full), ("bc", chained)):
+        model = orient_triplet(t, OPTIONS)
+        assert model.success, model.reason
+        assert model.report["camera_c_from"] == ("pair (0, 2)" if name == "ac" else "pair (1, 2) chained to (0, 1)")
+        poses = model.block.poses
+        errors[name] = max(np.linalg.norm(p.center - q.center) for p, q in zip(poses, truth))
+        assert abs(model.baseline_ratio / np.linalg.norm(truth[2].center) - 1.0) < 0.05
+        assert model.block.n_points > 200
+    assert 1e-5 < errors["bc"] < 0.05  # units of the first baseline; 1 px noise
+    assert errors["bc"] < 3.0 * errors["ac"] + 0.01
 
 
 # --------------------------------------------------------------------------- executors

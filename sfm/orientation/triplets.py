@@ -81,6 +81,9 @@ class TripletOptions:
     min_angle_deg : ... or whose triangulation angle is below this, degrees
     min_points : fewer points than this after the check or after the bundle adjustment fail it
     adjust : the robust bundle adjustment
+    chain_fallback : where the pair (a, c) has no pose or gives no consistent triplet, orient
+        camera c from the pair (b, c) chained to (a, b) instead (wide baselines, where the pair
+        of every second image is the first to fail)
     seed : base seed; triplet ``(a, b, c)`` draws from ``default_rng([seed, a, b, c])``
     blas_threads : BLAS threads during :func:`orient_triplets` (None: leave as they are)
     """
@@ -93,6 +96,7 @@ class TripletOptions:
     min_angle_deg: float = 1.0
     min_points: int = 20
     adjust: AdjustOptions = field(default_factory=AdjustOptions)
+    chain_fallback: bool = True
     seed: int = 0
     blas_threads: int | None = 1
 
@@ -105,6 +109,8 @@ class TripletOptions:
         check_fields_at_least(self, 0, "seed", "min_angle_deg", "scale_min_angle_deg")
         positive("max_reproj_px", self.max_reproj_px)
         positive("scale_outlier_sigmas", self.scale_outlier_sigmas)
+        if not isinstance(self.chain_fallback, bool):
+            raise ValueError(f"chain_fallback: expected a bool, got {self.chain_fallback!r}")
 
 
 @dataclass(frozen=True, eq=False)
@@ -415,41 +421,94 @@ def orient_triplet(triplet: TripletInput, options: TripletOptions | None = None,
     kp_a, kp_b, kp_c = triplet.keypoints
     report: dict = {"images": [a, b, c]}
 
-    pairs = {}
-    for name, pair, cam_j in (("ab", triplet.pair_ab, cam_b), ("ac", triplet.pair_ac, cam_c)):
-        oriented = _orient_pair(pair, cam_a, cam_j, options, rng)
-        report[f"pair_{name}"] = oriented.report
-        if oriented.pose is None:
-            j = b if name == "ab" else c
-            return _failed(triplet.images, f"pair ({a}, {j}): {oriented.reason}", report, t0)
-        pairs[name] = oriented
-    report["seconds_two_view"] = round(time.perf_counter() - t0, 4)
-
-    bc = None
+    ab = _orient_pair(triplet.pair_ab, cam_a, cam_b, options, rng)
+    report["pair_ab"] = ab.report
+    if ab.pose is None:
+        return _failed(triplet.images, f"pair ({a}, {b}): {ab.reason}", report, t0)
+    ac = _orient_pair(triplet.pair_ac, cam_a, cam_c, options, rng)
+    report["pair_ac"] = ac.report
+    bc_keys = None
     if triplet.pair_bc is not None:
         keep = one_to_one(triplet.pair_bc.k_i, triplet.pair_bc.k_j)
-        bc = np.stack([triplet.pair_bc.k_i[keep], triplet.pair_bc.k_j[keep]], axis=1)
-    tracks = triplet_tracks(pairs["ab"].keypoints, pairs["ac"].keypoints, bc)
+        bc_keys = np.stack([triplet.pair_bc.k_i[keep], triplet.pair_bc.k_j[keep]], axis=1)
+    report["seconds_two_view"] = round(time.perf_counter() - t0, 4)
+
+    # Camera 3 from the pair (a, c) as Mayer does; where that pair has no pose or gives no
+    # consistent triplet, from the pair (b, c) chained to (a, b): the same construction rooted
+    # at camera b (pairs b-a and b-c, the scale of b-c from the common points).
+    why = f"pair ({a}, {c}): {ac.reason}" if ac.pose is None else ""
+    attempts = [] if ac.pose is None else ["ac"]
+    if options.chain_fallback and triplet.pair_bc is not None:
+        attempts.append("bc")
+    model = None
+    for via in attempts:
+        if via == "ac":
+            model = _solve_triplet(triplet, ab, ac.keypoints, ac.pose, bc_keys, "ac", options, report, t0)
+        else:
+            bc = _orient_pair(triplet.pair_bc, cam_b, cam_c, options, rng)
+            report["pair_bc"] = bc.report
+            if bc.pose is None:
+                why = why or f"pair ({b}, {c}): {bc.reason}"
+                continue
+            ac_keys = None
+            if triplet.pair_ac is not None:
+                keep = one_to_one(triplet.pair_ac.k_i, triplet.pair_ac.k_j)
+                ac_keys = np.stack([triplet.pair_ac.k_i[keep], triplet.pair_ac.k_j[keep]], axis=1)
+            model = _solve_triplet(triplet, ab, bc.keypoints, bc.pose, ac_keys, "bc", options, report, t0)
+        if model.success:
+            return model
+        report[f"failed_via_{via}"] = model.reason
+        why = model.reason if via == "ac" or not why else why
+    if model is None:
+        return _failed(triplet.images, why, report, t0)
+    return _failed(triplet.images, why or model.reason, report, t0, model.baseline_ratio)
+
+
+def _solve_triplet(triplet: TripletInput, ab: _Oriented, third_keys: np.ndarray, third_pose: Rigid3,
+                   other_keys: np.ndarray | None, via: str, options: TripletOptions, report: dict,
+                   t0: float) -> TripletModel:
+    """Tracks, scale, three-ray check and bundle adjustment of a triplet whose camera c comes from
+    the pair (a, c) (``via="ac"``: ``third_pose = c_from_a``) or (b, c) (``via="bc"``: ``c_from_b``);
+    ``third_keys`` are that pair's inlier keypoint pairs, ``other_keys`` those of the remaining
+    pair (the one that confirms or contradicts the tracks), or None."""
+    a, b, c = triplet.images
+    cam_a, cam_b, cam_c = triplet.cameras
+    kp_a, kp_b, kp_c = triplet.keypoints
+    report["camera_c_from"] = f"pair ({a}, {c})" if via == "ac" else f"pair ({b}, {c}) chained to ({a}, {b})"
+    if via == "ac":
+        tracks = triplet_tracks(ab.keypoints, third_keys, other_keys)
+        kp = tracks.keypoints
+    else:  # rooted at b: pairs b-a and b-c, confirmed by a-c; columns back to (a, b, c)
+        tracks = triplet_tracks(ab.keypoints[:, ::-1], third_keys, other_keys)
+        kp = tracks.keypoints[:, [1, 0, 2]]
     report["tracks"] = tracks.counts
 
     t1 = time.perf_counter()
-    kp = tracks.keypoints
     xn = np.stack([_normalized(cam_a, kp_a, kp[:, 0]), _normalized(cam_b, kp_b, kp[:, 1]),
                    _normalized(cam_c, kp_c, kp[:, 2])], axis=1).reshape(-1, 3, 2)
     d = tracks.direct
-    scale = estimate_scale(xn[d, 0], xn[d, 1], xn[d, 2], pairs["ab"].pose, pairs["ac"].pose,
-                           options.scale_min_angle_deg, options.scale_outlier_sigmas)
+    if via == "ac":
+        scale = estimate_scale(xn[d, 0], xn[d, 1], xn[d, 2], ab.pose, third_pose,
+                               options.scale_min_angle_deg, options.scale_outlier_sigmas)
+    else:
+        scale = estimate_scale(xn[d, 1], xn[d, 0], xn[d, 2], ab.pose.inverse(), third_pose,
+                               options.scale_min_angle_deg, options.scale_outlier_sigmas)
     report["baseline_ratio"] = scale.report
     if scale.inlier.sum() < options.min_common_points:
         counts = tracks.counts
+        first = a if via == "ac" else b
         return _failed(triplet.images, f"too few common points: {int(scale.inlier.sum())} with a usable scale ratio "
-                                       f"({counts['direct']} matched in both pairs, {counts['conflicts']} of them "
-                                       f"contradicted by the pair ({b}, {c}), {int(scale.usable.sum())} triangulated "
+                                       f"({counts['direct']} matched in both pairs of image {first}, "
+                                       f"{counts['conflicts']} of them contradicted by the third pair, "
+                                       f"{int(scale.usable.sum())} triangulated "
                                        f"under at least {options.scale_min_angle_deg} deg in both), "
                                        f"need {options.min_common_points}", report, t0)
     s = scale.ratio
-    c_from_a = Rigid3(pairs["ac"].pose.rotation, s * pairs["ac"].pose.translation)
-    poses = (Rigid3.identity(), pairs["ab"].pose, c_from_a)
+    scaled = Rigid3(third_pose.rotation, s * third_pose.translation)
+    c_from_a = scaled if via == "ac" else scaled * ab.pose
+    poses = (Rigid3.identity(), ab.pose, c_from_a)
+    if via == "bc":  # the ratio estimated is b-c over a-b; report a-c over a-b
+        s = float(np.linalg.norm(c_from_a.center) / np.linalg.norm(ab.pose.center))
     report["seconds_scale"] = round(time.perf_counter() - t1, 4)
 
     t1 = time.perf_counter()
