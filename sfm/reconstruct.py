@@ -45,6 +45,7 @@ from tqdm import tqdm
 from matching.image_io import Image, ImageError, load_image
 from matching.pairs import FeatureOptions, PairMatches, PairOptions, match_pair, prepare_image
 from sfm.bundle import BundleOptions, BundleProblem, bundle_adjust
+from sfm.bundle.covariance import center_covariance
 from sfm.geometry.camera import Camera
 from sfm.inputs import InputError, check_camera_fits, initial_camera, list_images, prepare_output_folder, read_known_cameras
 from sfm.io_utils import atomic_path
@@ -215,6 +216,8 @@ def final_adjustment(block: Block, refine_intrinsics: bool, options: Reconstruct
         pose_std = np.sqrt(np.clip(np.diagonal(cov.poses, axis1=1, axis2=2), 0, None))
         for k, entry in enumerate(per_image.values()):  # in block order, like the poses
             entry["pose_std"] = {"rotation_deg": np.degrees(pose_std[k, :3]).tolist(), "translation": pose_std[k, 3:].tolist()}
+            # the camera centre's 3x3 covariance (scene units^2, in the stated gauge): sfm compare draws it
+            entry["center_cov"] = center_covariance(adjusted.poses[k], cov.poses[k]).tolist()
         pstd = np.sqrt(np.clip(np.trace(cov.points[pts], axis1=1, axis2=2), 0, None))
         report["point_std_median"] = float(np.median(pstd)) if len(pstd) else None
     return final, report

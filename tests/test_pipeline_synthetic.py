@@ -71,5 +71,11 @@ def test_engine_recovers_the_rendered_sequence(textures, tmp_path):
     assert 1e-3 < res["mean_reproj_px"] < 0.1
     report = json.loads((out / "report.json").read_text())
     assert report["not_oriented"] == {}
-    sigma0 = report["stages"]["final_adjustment"]["models"][0]["sigma0"]
-    assert 0.002 < sigma0 < 0.5
+    model = report["stages"]["final_adjustment"]["models"][0]
+    assert 0.002 < model["sigma0"] < 0.5
+    # camera-centre covariances in the gauge of the final adjustment (image 0 fixed): the first
+    # centre is fixed, the others' standard deviations far below the spacing of 0.35 m (model units)
+    covs = [np.array(e["center_cov"]) for e in model["per_image"].values()]
+    assert len(covs) == 6 and all(c.shape == (3, 3) for c in covs)
+    stds = np.array([np.sqrt(max(np.linalg.eigvalsh(c).max(), 0.0)) for c in covs])
+    assert stds[0] < 1e-9 and np.all(stds[1:] > 1e-7) and np.all(stds[1:] < 0.05)

@@ -104,3 +104,20 @@ def _point_covariances(layout: Layout, normal: Normal, M: np.ndarray, sigma_c: n
         blocks = np.einsum("rpi,rpj->pij", Yc.reshape(r, chunk.n_points, 3), T.reshape(r, chunk.n_points, 3), optimize=True)
         cov[chunk.points] += blocks
     return cov
+
+
+def center_jacobian(pose) -> np.ndarray:
+    """(3, 6) derivative of the camera centre ``C = -R^T t`` of a ``cam_from_world`` pose w.r.t.
+    its increment ``(dw, dt)`` (``R <- exp(dw) R``, ``t <- t + dt``): ``[-R^T [t]x, -R^T]``."""
+    from sfm.geometry.rigid import skew
+
+    Rt = pose.rotation.T
+    return np.hstack([-Rt @ skew(pose.translation), -Rt])
+
+
+def center_covariance(pose, pose_covariance: np.ndarray) -> np.ndarray:
+    """(3, 3) covariance of the camera centre from the (6, 6) covariance of the pose increment
+    (:attr:`BundleCovariance.poses`), scene units squared, in the gauge of that covariance."""
+    J = center_jacobian(pose)
+    cov = J @ np.asarray(pose_covariance, dtype=np.float64) @ J.T
+    return 0.5 * (cov + cov.T)
