@@ -567,6 +567,13 @@ class _State:
     cov: np.ndarray
     noise: np.ndarray
 
+    def move(self, idx: np.ndarray, step: np.ndarray) -> None:
+        """Add the (K, 8) parameter increments ``step`` (x2, A row-major, gain, offset) to matches ``idx``."""
+        self.x2[idx] += step[:, :2]
+        self.A[idx] += step[:, 2:6].reshape(-1, 2, 2)
+        self.gain[idx] += step[:, 6]
+        self.offset[idx] += step[:, 7]
+
 
 def _initial_state(x2: np.ndarray, A: np.ndarray) -> _State:
     """State of N matches before the iteration (gain 1, offset 0, nothing converged)."""
@@ -626,10 +633,7 @@ def _iterate(state: _State, active: np.ndarray, coeffs2: np.ndarray, template: n
     rhs = (JtW @ r[..., None])[..., 0]
     cond_ok = _positive_definite(N)
     step = np.linalg.solve(np.where(cond_ok[:, None, None], N, np.eye(N_PARAMS)), rhs[..., None])[..., 0]
-    state.x2[active] += step[:, :2]
-    state.A[active] += step[:, 2:6].reshape(-1, 2, 2)
-    state.gain[active] += step[:, 6]
-    state.offset[active] += step[:, 7]
+    state.move(active, step)
     state.iterations[active] += 1
 
     lo, hi = opt.scale_range
@@ -644,20 +648,17 @@ def _iterate(state: _State, active: np.ndarray, coeffs2: np.ndarray, template: n
         idx = active[done]
         state.converged[idx] = True
         state.ccc[idx] = _pearson(template[idx], values[done])
-        fit = state.ccc[idx] >= opt.ccc_min  # the others fail: their covariance is not needed
+        fit = done.copy()  # the others fail on the CCC: their statistics are not needed
+        fit[done] = state.ccc[idx] >= opt.ccc_min
         if fit.any():
-            sel, idx = np.flatnonzero(done)[fit], idx[fit]
-            Jt, N, taps, rs, gs, ds = Jt[sel], N[sel], taps.rows(done, len(wts)).rows(fit, len(wts)), r[sel], gain[sel], d[sel]
+            idx = active[fit]
+            Jt, N, taps, rs, gs, ds = Jt[fit], N[fit], taps.rows(fit, len(wts)), r[fit], gain[fit], d[fit]
             if opt.noise_model == "interpolation":  # one Newton step from the plain to the noise-corrected cost
                 k2, dk2 = _noise_factors(taps, rs.shape)
                 g = 0.5 * _noise_variance(rs, k2, gs)[:, None] * _noise_gradient(k2, dk2, ds, gs, wts)
                 ok = _well_conditioned(N)
                 corr = np.linalg.solve(np.where(ok[:, None, None], N, np.eye(N_PARAMS)), g[..., None])[..., 0]
-                corr[~ok] = 0.0
-                state.x2[idx] += corr[:, :2]
-                state.A[idx] += corr[:, 2:6].reshape(-1, 2, 2)
-                state.gain[idx] += corr[:, 6]
-                state.offset[idx] += corr[:, 7]
+                state.move(idx, np.where(ok[:, None], corr, 0.0))
             state.cov[idx], state.noise[idx] = _covariance(Jt, N, ds, wts, rs, taps, gs, opt.noise_model)
     return active[~bad & ~done], active[done]
 

@@ -401,14 +401,6 @@ def _timings(src: Source) -> dict | None:
 # ---------------------------------------------------------------------------------------- alignment
 
 
-def similarity_of(model_poses: dict[str, Rigid3], ref_poses: dict[str, Rigid3], rng=0) -> tuple[Similarity, list[str], np.ndarray]:
-    """The similarity ``ref_from_model`` of :func:`sfm.evaluation.evaluate_poses`, made the same way.
-
-    Returns the similarity, the common image names (sorted) and the inlier mask of the centres.
-    """
-    return align_poses(model_poses, ref_poses, rng)
-
-
 def _sim_json(scale: float, R: np.ndarray, t: np.ndarray) -> dict:
     from sfm.geometry.rigid import rotation_to_quaternion
 
@@ -645,7 +637,7 @@ def _compare(listing, out: Path, camera_path: Path | None, camera, gt_dir, ours_
                 missing.append(f"{LABELS[k]} against the ground truth: {src.model_dir}: {exc}")
                 continue
             systems[k]["vs_gt"] = ev
-            sim, common, _ = similarity_of(poses_of(src.model), poses_of(gt.model), options.seed)
+            sim, common, _ = align_poses(poses_of(src.model), poses_of(gt.model), options.seed)
             sims_to_gt[k] = sim
             check = alignment_check(src.model, gt.model, sim, common, True, log_path)
             _compare_errors(ev, check)
@@ -660,7 +652,7 @@ def _compare(listing, out: Path, camera_path: Path | None, camera, gt_dir, ours_
             ovc["error"] = f"{ours.model_dir}: {exc} (COLMAP's model {colmap.model_dir})"
             missing.append(f"ours against COLMAP: {ovc['error']}")
         else:
-            sim, common, _ = similarity_of(poses_of(ours.model), poses_of(colmap.model), options.seed)
+            sim, common, _ = align_poses(poses_of(ours.model), poses_of(colmap.model), options.seed)
             scale = sims_to_gt["colmap"].scale if "colmap" in sims_to_gt else None
             f = scale if scale is not None else 1.0
             per = {k: {"pos_diff": v["pos_err"] * f, "rot_diff_deg": v["rot_err_deg"]} for k, v in ev["per_image"].items()}

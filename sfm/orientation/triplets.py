@@ -427,41 +427,42 @@ def orient_triplet(triplet: TripletInput, options: TripletOptions | None = None,
         return _failed(triplet.images, f"pair ({a}, {b}): {ab.reason}", report, t0)
     ac = _orient_pair(triplet.pair_ac, cam_a, cam_c, options, rng)
     report["pair_ac"] = ac.report
-    bc_keys = None
-    if triplet.pair_bc is not None:
-        keep = one_to_one(triplet.pair_bc.k_i, triplet.pair_bc.k_j)
-        bc_keys = np.stack([triplet.pair_bc.k_i[keep], triplet.pair_bc.k_j[keep]], axis=1)
     report["seconds_two_view"] = round(time.perf_counter() - t0, 4)
 
     # Camera 3 from the pair (a, c) as Mayer does; where that pair has no pose or gives no
     # consistent triplet, from the pair (b, c) chained to (a, b): the same construction rooted
-    # at camera b (pairs b-a and b-c, the scale of b-c from the common points).
-    why = f"pair ({a}, {c}): {ac.reason}" if ac.pose is None else ""
-    attempts = [] if ac.pose is None else ["ac"]
-    if options.chain_fallback and triplet.pair_bc is not None:
-        attempts.append("bc")
+    # at camera b (pairs b-a and b-c, the scale of b-c from the common points). The reason
+    # reported is that of the first attempt that failed.
+    reasons = [] if ac.pose is not None else [f"pair ({a}, {c}): {ac.reason}"]
     model = None
-    for via in attempts:
-        if via == "ac":
-            model = _solve_triplet(triplet, ab, ac.keypoints, ac.pose, bc_keys, "ac", options, report, t0)
-        else:
-            bc = _orient_pair(triplet.pair_bc, cam_b, cam_c, options, rng)
-            report["pair_bc"] = bc.report
-            if bc.pose is None:
-                why = why or f"pair ({b}, {c}): {bc.reason}"
-                continue
-            ac_keys = None
-            if triplet.pair_ac is not None:
-                keep = one_to_one(triplet.pair_ac.k_i, triplet.pair_ac.k_j)
-                ac_keys = np.stack([triplet.pair_ac.k_i[keep], triplet.pair_ac.k_j[keep]], axis=1)
-            model = _solve_triplet(triplet, ab, bc.keypoints, bc.pose, ac_keys, "bc", options, report, t0)
+    if ac.pose is not None:
+        model = _solve_triplet(triplet, ab, ac.keypoints, ac.pose, _one_to_one_keys(triplet.pair_bc), "ac", options,
+                               report, t0)
         if model.success:
             return model
-        report[f"failed_via_{via}"] = model.reason
-        why = model.reason if via == "ac" or not why else why
-    if model is None:
-        return _failed(triplet.images, why, report, t0)
-    return _failed(triplet.images, why or model.reason, report, t0, model.baseline_ratio)
+        report["failed_via_ac"] = model.reason
+        reasons.append(model.reason)
+    if options.chain_fallback and triplet.pair_bc is not None:
+        bc = _orient_pair(triplet.pair_bc, cam_b, cam_c, options, rng)
+        report["pair_bc"] = bc.report
+        if bc.pose is None:
+            reasons.append(f"pair ({b}, {c}): {bc.reason}")
+        else:
+            model = _solve_triplet(triplet, ab, bc.keypoints, bc.pose, _one_to_one_keys(triplet.pair_ac), "bc",
+                                   options, report, t0)
+            if model.success:
+                return model
+            report["failed_via_bc"] = model.reason
+            reasons.append(model.reason)
+    return _failed(triplet.images, reasons[0], report, t0, float("nan") if model is None else model.baseline_ratio)
+
+
+def _one_to_one_keys(pair: PairCorrespondences | None) -> np.ndarray | None:
+    """The (M, 2) keypoint pairs of ``pair`` that are one-to-one (:func:`one_to_one`), or None."""
+    if pair is None:
+        return None
+    keep = one_to_one(pair.k_i, pair.k_j)
+    return np.stack([pair.k_i[keep], pair.k_j[keep]], axis=1)
 
 
 def _solve_triplet(triplet: TripletInput, ab: _Oriented, third_keys: np.ndarray, third_pose: Rigid3,
