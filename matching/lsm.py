@@ -196,6 +196,7 @@ def _noise_polynomial(left: np.ndarray, right: np.ndarray) -> np.ndarray:
     return np.array([np.fliplr(Q).trace(offset=Q.shape[1] - 1 - s) for s in range(Q.shape[0] + Q.shape[1] - 1)])
 
 
+_PREFILTER32 = PREFILTER.astype(np.float32)
 _Q = _noise_polynomial(_BSPLINE, _BSPLINE)  # var of interpolated noise / sigma^2 along one axis
 _DQ = _Q[1:] * np.arange(1, 7)  # its derivative w.r.t. t
 _QD = _noise_polynomial(_DBSPLINE, _DBSPLINE)  # var of the interpolant's derivative / sigma^2
@@ -221,6 +222,16 @@ def _prefilter(image: np.ndarray) -> np.ndarray:
     return cv2.sepFilter2D(image, cv2.CV_64F, PREFILTER, PREFILTER, borderType=cv2.BORDER_REFLECT_101)
 
 
+def _sample_coefficients(image: np.ndarray) -> np.ndarray:
+    """The spline coefficients LSM samples: of a validated (H, W) float64 image, in single precision.
+
+    Single precision doubles the speed of the prefilter and of the gathers; the errors are ~1e-6
+    grey levels (of 1) against noise of ~1e-2 (positions, residuals and normal equations stay in
+    double precision)."""
+    img = image.astype(np.float32)
+    return cv2.sepFilter2D(img, cv2.CV_32F, _PREFILTER32, _PREFILTER32, borderType=cv2.BORDER_REFLECT_101)
+
+
 @dataclass(frozen=True, eq=False)
 class SplineImage:
     """The cubic B-spline of an image, to interpolate it repeatedly without recomputing the
@@ -231,7 +242,8 @@ class SplineImage:
 
     Attributes
     ----------
-    coefficients : (H, W) spline coefficients of the image (:func:`spline_coefficients`, read-only)
+    coefficients : (H, W) float32 spline coefficients of the image, as :func:`least_squares_match`
+        samples them (:func:`spline_coefficients` in single precision; read-only)
     """
 
     coefficients: np.ndarray
@@ -239,7 +251,7 @@ class SplineImage:
     @classmethod
     def from_image(cls, image: np.ndarray) -> SplineImage:
         """The spline of an (H, W) grey image (validated as in :func:`least_squares_match`)."""
-        coeffs = _prefilter(_as_image("image", image))
+        coeffs = _sample_coefficients(_as_image("image", image))
         coeffs.flags.writeable = False
         return cls(coeffs)
 
@@ -691,10 +703,7 @@ def least_squares_match(image1: np.ndarray, image2: np.ndarray | SplineImage, x1
     if isinstance(image2, SplineImage):
         coeffs2 = image2.coefficients
     else:
-        coeffs2 = _prefilter(_as_image("image2", image2))
-    # samples in single precision: twice the speed of the gathers, errors ~1e-7 grey levels against
-    # noise of ~1e-2 (positions, residuals and normal equations stay in double precision)
-    coeffs2 = coeffs2.astype(np.float32)
+        coeffs2 = _sample_coefficients(_as_image("image2", image2))
     p1, p2 = as_points("x1", x1), as_points("x2", x2)
     same_length(("x1", "x2"), p1, p2)
     wts = _weights(opt)

@@ -55,17 +55,20 @@ correlation patches of each level are cached in it on first use).
    ``min_matches`` inliers or no orientation ends the descent; the previous level is then the last
    matched level.
 3. **Level 0.** By default level 0 itself is matched as in 2. (its Förstner points are there
-   anyway), with a larger LSM template than on the coarser levels (``lsm_level0``: 25 x 25 pixels;
-   the precision of a match grows with its template, and the full-resolution corners are small).
+   anyway), with a larger LSM template than on the coarser levels (``lsm_level0``: 31 x 31 pixels;
+   the precision of a match grows with its template, and the full-resolution corners are small:
+   on the 26 Strecha pairs 31 x 31 gives epipolar residuals up to 19 % (median 8 %) smaller than
+   25 x 25 and 3 % more matches, at about 25 % more level-0 LSM time).
    With ``finest_level > 0`` the inlier matches of the last matched level are instead carried to
    the next finer level and tracked down by LSM on every level
    (:func:`matching.tracking.track_to_level0`, the template centred on the carried point of
    image 1), with ``lsm_level0`` on level 0. Either way the final orientation is estimated on the
    level-0 matches with the original cameras, and its inliers are the matches returned.
 
-   LSM's iterations dominate the run time; the defaults stop at a step of 0.01 px (the accuracy
-   of good matches is 0.03 to 0.05 px) after at most 15 (coarser levels) or 20 (level 0)
-   iterations. Matches that need more are not worth them: on the Middlebury rings those
+   LSM's iterations dominate the run time; the defaults stop at a step of 0.01 px on the coarser
+   levels and 0.02 px on level 0 (the accuracy of good matches is 0.03 to 0.05 px; the remaining
+   iteration error at 0.02 px is 0.07 of a match's standard deviation, median) after at most 15
+   (coarser levels) or 20 (level 0) iterations. Matches that need more are not worth them: on the Middlebury rings those
    converging after 20 to 60 iterations lie 0.2 to 0.8 px from the reference epipolar lines, those
    converging within 20 about 0.07 to 0.2 px.
 
@@ -330,7 +333,7 @@ class PairOptions:
     unique_px: float = 1.0
     lsm: LsmOptions = field(default_factory=lambda: LsmOptions(tolerance=0.01, max_iterations=15))
     lsm_level0: LsmOptions = field(
-        default_factory=lambda: LsmOptions(patch_size=25, tolerance=0.01, max_iterations=20))
+        default_factory=lambda: LsmOptions(patch_size=31, tolerance=0.02, max_iterations=20))
     two_view: TwoViewOptions = field(default_factory=TwoViewOptions)
 
     def __post_init__(self) -> None:

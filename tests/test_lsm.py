@@ -349,7 +349,9 @@ def test_spline_image_gives_the_same_results_and_is_immutable(affine_pair):
     x1 = grid_points(35, 125, 10, rng)
     start = x1 @ AFFINE.T + t + rng.uniform(-1, 1, x1.shape)
     spline = SplineImage.from_image(b)
-    np.testing.assert_array_equal(spline.coefficients, lsm.spline_coefficients(b))
+    assert spline.coefficients.dtype == np.float32  # as LSM samples them: single precision
+    err = np.abs(spline.coefficients - lsm.spline_coefficients(b))
+    assert 0 < err.max() < 1e-5  # rounded, not recomputed differently
     for opt in (LsmOptions(), LsmOptions(gaussian_sigma=4.0), LsmOptions(noise_model="white")):
         res = least_squares_match(a, b, x1, start, options=opt)
         assert res.success.mean() > 0.9
