@@ -391,10 +391,12 @@ def _template(image1: np.ndarray, x1: np.ndarray, radius: int) -> tuple[np.ndarr
     c = np.rint(x1).astype(np.intp)
     inside = (c[:, 0] >= radius) & (c[:, 0] < w - radius) & (c[:, 1] >= radius) & (c[:, 1] < h - radius)
     c = np.where(inside[:, None], c, radius)
-    u = np.arange(-radius, radius + 1)
+    size = 2 * radius + 1
+    u = np.arange(-radius, radius + 1, dtype=np.float64)
     gx, gy = np.meshgrid(u, u)  # row-major patch: index = (v + r) * s + (u + r)
-    px = c[:, :, None] + np.stack([gx.ravel(), gy.ravel()])[None]  # (N, 2, n) integer pixels
-    return image1[px[:, 1], px[:, 0]], px - x1[:, :, None], inside
+    windows = np.lib.stride_tricks.sliding_window_view(image1, (size, size))  # [top, left, v, u], a view
+    values = windows[c[:, 1] - radius, c[:, 0] - radius].reshape(len(c), size * size)
+    return values, np.stack([gx.ravel(), gy.ravel()])[None] + (c - x1)[:, :, None], inside
 
 
 def _coarse_samples(options: LsmOptions) -> np.ndarray | None:
