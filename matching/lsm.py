@@ -94,6 +94,19 @@ class LsmOptions:
         through the centre (1: no coarse phase; also none when that leaves fewer than 7 x 7 pixels)
     coarse_tolerance : pixels; the coarse phase hands a match to the whole template when its step
         moves the patch corners by less than this (``max_iterations`` applies to each phase)
+    max_relaxation : the whole template's Gauss-Newton steps are over-relaxed, by at most this
+        factor (1: plain Gauss-Newton). The residuals of real images are not zero (noise, the affine
+        model's misfit), so Gauss-Newton converges only linearly there, each step shorter than the
+        last by a factor ``rho`` of 0.2 to 0.4 on the Strecha images; a step times ``1 / (1 - rho)``,
+        ``rho`` the ratio of a match's last two steps, lands near the limit of the remaining ones.
+        Where Gauss-Newton converges quadratically (``rho`` near 0) the steps stay plain.
+        Convergence is judged on the plain step, so the fixed point is unchanged. On the 2254
+        level-0 candidates of fountain 0000 | 0001 (31 x 31 pixels, with the coarse phase's 1.2):
+        15 % less work (iterations weighted by their template pixels), 1574 successes instead of
+        1576, and the distance to the converged minimum 0.03 of a match's standard deviation
+        instead of 0.07 (median).
+    max_coarse_relaxation : the same for the coarse phase (far from the minimum large factors make
+        some candidates diverge)
     """
 
     patch_size: int = 15
@@ -108,6 +121,8 @@ class LsmOptions:
     block_size: int = 200
     coarse_step: int = 2
     coarse_tolerance: float = 0.05
+    max_relaxation: float = 1.5
+    max_coarse_relaxation: float = 1.2
 
     def __post_init__(self) -> None:
         if not isinstance(self.patch_size, (int, np.integer)) or self.patch_size < 5 or self.patch_size % 2 == 0:
@@ -130,6 +145,8 @@ class LsmOptions:
         if not isinstance(self.coarse_step, (int, np.integer)) or self.coarse_step < 1:
             raise ValueError(f"coarse_step: must be an integer >= 1, got {self.coarse_step!r}")
         positive("coarse_tolerance", self.coarse_tolerance)
+        in_range("max_relaxation", self.max_relaxation, 1.0, 3.0)
+        in_range("max_coarse_relaxation", self.max_coarse_relaxation, 1.0, 3.0)
         if self.noise_model not in ("interpolation", "white"):
             raise ValueError(f"noise_model: must be 'interpolation' or 'white', got {self.noise_model!r}")
 
@@ -580,6 +597,7 @@ class _State:
     ccc: np.ndarray
     cov: np.ndarray
     noise: np.ndarray
+    last_moved: np.ndarray  # (N,) corner motion of the previous plain step of the phase (NaN: none)
 
     def move(self, idx: np.ndarray, step: np.ndarray) -> None:
         """Add the (K, 8) parameter increments ``step`` (x2, A row-major, gain, offset) to matches ``idx``."""
@@ -594,7 +612,7 @@ def _initial_state(x2: np.ndarray, A: np.ndarray) -> _State:
     n = len(x2)
     return _State(x2=x2.copy(), A=A, gain=np.ones(n), offset=np.zeros(n), iterations=np.zeros(n, dtype=np.intp),
                   converged=np.zeros(n, dtype=bool), ccc=np.full(n, np.nan), cov=np.full((n, 2, 2), np.nan),
-                  noise=np.full(n, np.nan))
+                  noise=np.full(n, np.nan), last_moved=np.full(n, np.nan))
 
 
 def _start_radiometry(state: _State, idx: np.ndarray, coeffs2: np.ndarray, template: np.ndarray,
@@ -647,7 +665,13 @@ def _iterate(state: _State, active: np.ndarray, coeffs2: np.ndarray, template: n
     rhs = (JtW @ r[..., None])[..., 0]
     cond_ok = _positive_definite(N)
     step = np.linalg.solve(np.where(cond_ok[:, None, None], N, np.eye(N_PARAMS)), rhs[..., None])[..., 0]
-    state.move(active, step)
+    moved = np.linalg.norm(step[:, :2], axis=1) + opt.radius * np.linalg.norm(step[:, 2:6], axis=1)
+    # over-relaxation from the observed rate of convergence rho (the ratio of the last two plain
+    # steps): steps times 1 / (1 - rho) (see LsmOptions.max_relaxation)
+    rho = np.nan_to_num(moved / state.last_moved[active], nan=0.0, posinf=0.0)
+    omega = np.minimum(1.0 / (1.0 - np.clip(rho, 0.0, 0.9)), opt.max_relaxation if final else opt.max_coarse_relaxation)
+    state.last_moved[active] = moved
+    state.move(active, step * omega[:, None])
     state.iterations[active] += 1
 
     lo, hi = opt.scale_range
@@ -656,7 +680,6 @@ def _iterate(state: _State, active: np.ndarray, coeffs2: np.ndarray, template: n
     bad = (~inside | ~cond_ok | ~np.isfinite(step).all(axis=1) | (state.gain[active] <= 0)
            | (np.linalg.norm(state.x2[active] - x2_start[active], axis=1) > max_shift)
            | (np.linalg.det(state.A[active]) <= 0) | (sv[:, 0] > hi) | (sv[:, 1] < lo))
-    moved = np.linalg.norm(step[:, :2], axis=1) + opt.radius * np.linalg.norm(step[:, 2:6], axis=1)
     done = ~bad & (moved < tolerance)
     if final and done.any():  # the step was below the tolerance: the statistics of this evaluation are final
         idx = active[done]
@@ -717,6 +740,7 @@ def least_squares_match(image1: np.ndarray, image2: np.ndarray | SplineImage, x1
     todo = np.flatnonzero(ok_template)
     for (tpl, dd, w), final, tol in phases:  # the coarse phase (if any) hands its converged matches on
         block = max(1, min(opt.block_size, BLOCK_SAMPLES // len(w)))
+        state.last_moved[:] = np.nan  # the rate of convergence is observed anew in each phase
         ready = []
         for start in range(0, len(todo), block):  # blocks keep the arrays in cache
             idx = todo[start:start + block]

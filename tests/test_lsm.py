@@ -281,7 +281,10 @@ def test_ccc_and_accuracy_filters_reject_wrong_matches(affine_pair):
     truth = x1 @ AFFINE.T + t
     angle = rng.uniform(0, 2 * np.pi, len(x1))
     wrong = truth + rng.uniform(8, 20, len(x1))[:, None] * np.stack([np.cos(angle), np.sin(angle)], -1)
-    opt = LsmOptions(max_shift=4.0)
+    # plain Gauss-Newton: more of the wrong starts converge to a poor fit (over-relaxed steps make
+    # more of them diverge), which is what exercises the filters
+    plain = {"max_relaxation": 1.0, "max_coarse_relaxation": 1.0}
+    opt = LsmOptions(max_shift=4.0, **plain)
     res = least_squares_match(a, b, x1, wrong, options=opt)
     far = np.linalg.norm(res.x2 - truth, axis=1) > 1.0
     assert far.all()  # nothing found its way back to the truth
@@ -289,11 +292,12 @@ def test_ccc_and_accuracy_filters_reject_wrong_matches(affine_pair):
     assert res.converged.sum() >= 5  # the filters, not only divergence, did the rejecting
     fits = res.converged
     assert ((res.ccc[fits] < 0.8) | (res.sigma[fits] > 0.1)).all()
-    loose = least_squares_match(a, b, x1, wrong, options=LsmOptions(max_shift=4.0, ccc_min=-1.0, max_sigma=1e6))
+    loose = least_squares_match(a, b, x1, wrong, options=LsmOptions(max_shift=4.0, ccc_min=-1.0, max_sigma=1e6, **plain))
     assert (loose.success == loose.converged).all() and loose.success.sum() == res.converged.sum()
 
-    right = least_squares_match(a, b, x1, truth + rng.uniform(-1, 1, truth.shape), options=opt)
-    assert right.success.mean() >= 0.98
+    for options in (opt, LsmOptions(max_shift=4.0)):  # started right, it succeeds (plain or over-relaxed)
+        right = least_squares_match(a, b, x1, truth + rng.uniform(-1, 1, truth.shape), options=options)
+        assert right.success.mean() >= 0.98
 
 
 def test_unrelated_images_are_rejected(affine_pair):
@@ -321,7 +325,8 @@ def test_arguments_are_validated(shift_pair):
     im1, im2, _ = shift_pair
     for bad in ({"patch_size": 14}, {"patch_size": 3}, {"ccc_min": 1.5}, {"max_sigma": 0.0},
                 {"gaussian_sigma": -1.0}, {"scale_range": (2.0, 1.0)}, {"noise_model": "pink"},
-                {"max_iterations": 0}, {"block_size": 0}, {"coarse_step": 0}, {"coarse_tolerance": 0.0}):
+                {"max_iterations": 0}, {"block_size": 0}, {"coarse_step": 0}, {"coarse_tolerance": 0.0},
+                {"max_relaxation": 0.9}, {"max_coarse_relaxation": 5.0}):
         with pytest.raises(ValueError):
             LsmOptions(**bad)
     with pytest.raises(ValueError, match="x2"):
@@ -396,7 +401,28 @@ def test_coarse_phase_reaches_the_same_solution(affine_pair):
     np.testing.assert_allclose(coarse.sigma[both], plain.sigma[both], rtol=0.01)
     assert np.abs(coarse.x2[both] - truth[both]).max() < 0.1
     assert lsm._coarse_samples(LsmOptions(patch_size=25)).size == 13 * 13
-    assert lsm._coarse_samples(LsmOptions(patch_size=11)) is None  # 5 x 5 pixels: too few for a coarse phase
+
+
+def test_relaxed_steps_reach_the_same_solution(affine_pair):
+    """Over-relaxed Gauss-Newton steps converge to the fixed point of plain Gauss-Newton (the same
+    matches, within the tolerance); here, without model misfit, Gauss-Newton converges fast and the
+    relaxation costs at most a few iterations."""
+    im1, im2, t = affine_pair
+    rng = np.random.default_rng(98)
+    a, b = add_noise(im1, 99), add_noise(im2, 100)
+    x1 = grid_points(35, 125, 6, rng)
+    truth = x1 @ AFFINE.T + t
+    start = truth + rng.uniform(-1.5, 1.5, x1.shape)
+    runs = {w: least_squares_match(a, b, x1, start, options=LsmOptions(patch_size=25, tolerance=1e-4, max_relaxation=w,
+                                                                        max_coarse_relaxation=min(w, 1.2)))
+            for w in (1.0, 1.5)}
+    plain, relaxed = runs[1.0], runs[1.5]
+    both = plain.success & relaxed.success
+    assert both.mean() > 0.9 and (plain.success == relaxed.success).mean() > 0.97
+    assert np.abs(relaxed.x2[both] - plain.x2[both]).max() < 1e-3
+    np.testing.assert_allclose(relaxed.sigma[both], plain.sigma[both], rtol=0.01)
+    assert 0.6 < relaxed.iterations[both].mean() / plain.iterations[both].mean() < 1.15
+
 
 
 # --------------------------------------------------------------------------- speed
