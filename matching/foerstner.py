@@ -78,8 +78,11 @@ step falls below 1e-5 px has settled and is not iterated further (the float64 po
 follows); one still held at ``max_shift + 0.5`` px from its maximum after the fourth Newton
 step has drifted away and is dropped (none of those came back within ``max_shift`` on the
 fountain-P11 and templeSparseRing levels). The patches are gathered around the maxima only
-and batched; NMS is a dilation. On a 3072 x 2048 image the pyramid, the noise estimate and
-the six levels take about 0.9 s on one core (the previous float64 implementation 4.6 s).
+(one gather fetches both gradients: they are stored interleaved) and batched with the points
+along the last axis, so that every elementwise product runs along the long axis; the BLAS
+products are the same as those of a points-first layout (the same bits). NMS is a dilation.
+On a 3072 x 2048 image the pyramid, the noise estimate and the six levels take about 0.7 s on
+one core (the previous float64 implementation 4.6 s).
 
 :func:`detect_pyramid` adapts the scales to small levels (:meth:`FoerstnerOptions.for_level`):
 the number of local maxima of ``w`` falls with ``sigma_i^2``, so a 96 x 64 level with
@@ -144,6 +147,14 @@ NOISE_SAMPLE_PIXELS = 1 << 19
 _NOISE_TILE = 32
 #: Points sub-pixel estimated at once (bounds the memory of the batched arrays).
 _CHUNK = 1024
+#: A batch of points whose count is a multiple of this is padded by :data:`_EXTRA_COLUMNS` copies of a point in
+#: :func:`_iterate`: rows of a multiple of 4 KiB in its (P^2, N) arrays make the CPU stall on false store-to-load
+#: dependencies (4K aliasing); the broadcast products of :func:`_weights_columns` were 6 times slower for
+#: N = 1024 than for N = 1000, the iteration of a full chunk of :data:`_CHUNK` points 1.4 times.
+_ALIASED_COLUMNS = 512
+_EXTRA_COLUMNS = 8
+#: Pixels per band of rows of the full-image arithmetic of :func:`_w_map` (its temporaries stay in the cache).
+_BAND_ELEMENTS = 1 << 18
 #: Estimates closer than this are one point (two maxima that converged to the same junction), pixels.
 DUPLICATE_DISTANCE = 0.5
 
@@ -434,6 +445,11 @@ def estimate_noise(gray) -> float:
     Noise standard deviation in grey values of the image.
     """
     arr, _, _ = _as_gray(gray)
+    return _estimate_noise(arr)
+
+
+def _estimate_noise(arr: np.ndarray) -> float:
+    """:func:`estimate_noise` of a contiguous float64 image checked by :func:`_as_gray`."""
     b = _kernel_radius(NOISE_GRADIENT_SIGMA)
     side = _NOISE_TILE + 2 * b
     if arr.size > NOISE_SAMPLE_PIXELS and min(arr.shape) >= side:
@@ -537,15 +553,25 @@ def _w_map(nxx: np.ndarray, nxy: np.ndarray, nyy: np.ndarray) -> np.ndarray:
     """``w = det N / tr N`` (``det`` clamped at 0; 0 where ``tr N = 0``), in the dtype of ``N``.
 
     ``tr N = 0`` only where ``N = 0`` (``N_xx, N_yy >= 0`` and ``N_xy^2 <= N_xx N_yy``), where the
-    clamped ``det`` is 0 too: dividing by ``max(tr N, tiny)`` gives the 0.
+    clamped ``det`` is 0 too: dividing by ``max(tr N, tiny)`` gives the 0. Computed in bands of
+    rows of about :data:`_BAND_ELEMENTS` pixels (the temporaries stay in the cache).
     """
-    w = np.multiply(nxx, nyy)
-    scratch = np.multiply(nxy, nxy)
-    w -= scratch
-    np.maximum(w, 0.0, out=w)
-    np.add(nxx, nyy, out=scratch)
-    np.maximum(scratch, np.finfo(w.dtype).tiny, out=scratch)
-    return np.divide(w, scratch, out=w)
+    height, width = nxx.shape
+    w = np.empty_like(nxx)
+    rows = max(1, _BAND_ELEMENTS // width)
+    scratch = np.empty((min(rows, height), width), dtype=w.dtype)
+    tiny = np.finfo(w.dtype).tiny
+    for r0 in range(0, height, rows):
+        a, b, c, out = nxx[r0 : r0 + rows], nxy[r0 : r0 + rows], nyy[r0 : r0 + rows], w[r0 : r0 + rows]
+        tmp = scratch[: len(out)]
+        np.multiply(a, c, out=out)
+        np.multiply(b, b, out=tmp)
+        out -= tmp
+        np.maximum(out, 0.0, out=out)
+        np.add(a, c, out=tmp)
+        np.maximum(tmp, tiny, out=tmp)
+        np.divide(out, tmp, out=out)
+    return w
 
 
 def _roundness(nxx: np.ndarray, nxy: np.ndarray, nyy: np.ndarray) -> np.ndarray:
@@ -577,65 +603,95 @@ def _maxima(w: np.ndarray, radius: int, w_min: float, border: int) -> tuple[np.n
         return empty, empty
     full, earlier = _nms_kernel(radius)
     largest = cv2.dilate(w, full, borderType=cv2.BORDER_CONSTANT, borderValue=-np.inf)
-    # w > 0 and w >= w_min in one comparison (in w's dtype; the smallest positive value stands for 0)
+    # w > 0 and w >= w_min in one comparison (in w's dtype; the smallest positive value stands for 0),
+    # with the largest neighbour in the same one
     threshold = max(w.dtype.type(w_min), np.finfo(w.dtype).smallest_subnormal)
+    np.maximum(largest, threshold, out=largest)
     mask = w >= largest
-    mask &= w >= threshold
     if border:
         mask[:border], mask[-border:], mask[:, :border], mask[:, -border:] = False, False, False, False
-    rows, cols = np.divmod(np.flatnonzero(mask), width)
-    # a plateau: drop a pixel with an equal neighbour before it (the dilation makes no neighbour larger)
-    ny, nx = rows[:, None] + earlier[:, 0], cols[:, None] + earlier[:, 1]
-    inside = (ny >= 0) & (ny < height) & (nx >= 0) & (nx < width)
-    tied = inside & (w[np.clip(ny, 0, height - 1), np.clip(nx, 0, width - 1)] == w[rows, cols][:, None])
-    first = ~tied.any(axis=1)
+    index = np.flatnonzero(mask)
+    rows, cols = np.divmod(index, width)
+    # a plateau: drop a pixel with an equal neighbour before it (the dilation makes no neighbour larger);
+    # neighbours (K, N), points last
+    flat = w.ravel()
+    value = flat[index]
+    if border >= radius:  # every neighbour is in the image
+        tied = flat[(earlier[:, 0] * width + earlier[:, 1])[:, None] + index] == value
+    else:
+        ny, nx = earlier[:, 0, None] + rows, earlier[:, 1, None] + cols
+        inside = (ny >= 0) & (ny < height) & (nx >= 0) & (nx < width)
+        tied = inside & (w[np.clip(ny, 0, height - 1), np.clip(nx, 0, width - 1)] == value)
+    first = ~tied.any(axis=0)
     return rows[first], cols[first]
+
+
+#: The item type holding a pair ``(gx, gy)`` of gradients of a dtype (one gather fetches both).
+_PAIR_ITEM = {np.dtype(np.float32): np.dtype(np.float64), np.dtype(np.float64): np.dtype(np.complex128)}
 
 
 @dataclass(frozen=True, eq=False)
 class _Gradients:
-    """Gradients with ``pad`` pixels of zeros on every side, from which patches are gathered.
+    """Gradients with ``pad`` pixels of zeros on every side, interleaved, from which patches are gathered.
 
-    ``gx``, ``gy`` are (H + 2 pad, W + 2 pad) float32 or float64; pixel (x, y) of the image is
-    ``gx[y + pad, x + pad]``.
+    ``pairs`` is (H + 2 pad, W + 2 pad, 2) float32 or float64: pixel (x, y) of the image has
+    ``gx = pairs[y + pad, x + pad, 0]`` and ``gy = pairs[y + pad, x + pad, 1]``; ``packed`` is the
+    same memory (H + 2 pad, W + 2 pad) with each pair as one item (:data:`_PAIR_ITEM`), so that a
+    patch of both gradients is one gather of neighbouring memory. Every patch must lie within the
+    padded arrays (``|offset| <= pad`` beyond the image).
     """
 
-    gx: np.ndarray
-    gy: np.ndarray
+    pairs: np.ndarray
     pad: int
+    packed: np.ndarray = dataclasses.field(init=False, repr=False)
+    _windows: dict = dataclasses.field(init=False, repr=False, default_factory=dict)
+
+    def __post_init__(self) -> None:
+        packed = self.pairs.reshape(-1, 2).view(_PAIR_ITEM[self.pairs.dtype]).reshape(self.pairs.shape[:2])
+        object.__setattr__(self, "packed", packed)
 
     @property
-    def inner(self) -> tuple[np.ndarray, np.ndarray]:
-        """Views of the (H, W) image part of ``gx`` and ``gy``."""
-        p = self.pad
-        return self.gx[p:-p, p:-p], self.gy[p:-p, p:-p]
+    def dtype(self) -> type:
+        return self.pairs.dtype.type
+
+    def gather_rows(self, centers: np.ndarray, half: int) -> np.ndarray:
+        """Patches around the pixels ``centers (N, 2)`` as rows ``(N, P^2)``, ``P = 2 half + 1``, of packed pairs, raster order."""
+        size = 2 * half + 1
+        windows = self._windows.get(size)
+        if windows is None:
+            windows = self._windows[size] = np.lib.stride_tricks.sliding_window_view(self.packed, (size, size))
+        o = self.pad - half
+        return windows[centers[:, 1] + o, centers[:, 0] + o].reshape(len(centers), size * size)
+
+    def split(self, packed: np.ndarray) -> np.ndarray:
+        """Packed pairs ``(...)`` (C-contiguous) as a view ``(..., 2)`` of ``gx`` and ``gy``."""
+        return packed.view(self.pairs.dtype).reshape(packed.shape + (2,))
 
     def gather(self, centers: np.ndarray, half: int, dtype=np.float64) -> tuple[np.ndarray, np.ndarray]:
-        """Patches ``(N, P, P)``, ``P = 2 half + 1``, of ``gx`` and ``gy`` around the pixels ``centers (N, 2)``.
-
-        Every patch must lie within the padded arrays (``|offset| <= pad`` beyond the image).
-        """
-        wp = self.gx.shape[1]
-        o = np.arange(-half, half + 1)
-        offsets = (o[:, None] * wp + o[None, :]).ravel()
-        base = (centers[:, 1] + self.pad) * wp + (centers[:, 0] + self.pad)
-        index = base[:, None] + offsets
+        """Patches ``(N, P, P)`` of ``gx`` and ``gy`` around the pixels ``centers (N, 2)``, in ``dtype``."""
+        both = self.split(self.gather_rows(centers, half))
         size = 2 * half + 1
         shape = (len(centers), size, size)
-        return (
-            np.take(self.gx.ravel(), index).reshape(shape).astype(dtype, copy=False),
-            np.take(self.gy.ravel(), index).reshape(shape).astype(dtype, copy=False),
-        )
+        return both[..., 0].astype(dtype).reshape(shape), both[..., 1].astype(dtype).reshape(shape)
+
+    def gather_columns(self, centers: np.ndarray, half: int, dtype=None) -> tuple[np.ndarray, np.ndarray]:
+        """Patches of ``gx`` and ``gy`` around ``centers (N, 2)`` as columns: ``(P^2, N)`` each, raster order.
+
+        ``dtype``: that of the result (``None``: the gradients'). The same values as :meth:`gather`,
+        points last (the batched arithmetic of :func:`_iterate` then runs along the long axis).
+        """
+        both = self.split(self.gather_rows(centers, half))
+        dtype = self.dtype if dtype is None else dtype
+        return both[..., 0].T.astype(dtype, order="C"), both[..., 1].T.astype(dtype, order="C")
 
 
-def _padded_gradients(gray: np.ndarray, sigma_d: float, pad: int) -> _Gradients:
-    """Gradients of ``gray`` (float32 or float64, kept) in zero-padded arrays (see :func:`gradients` for the filters)."""
-    height, width = gray.shape
-    gx = np.zeros((height + 2 * pad, width + 2 * pad), dtype=gray.dtype)
-    gy = np.zeros_like(gx)
-    grads = _Gradients(gx, gy, pad)
-    _gradients_into(gray, sigma_d, *grads.inner)
-    return grads
+def _padded_gradients(gx: np.ndarray, gy: np.ndarray, pad: int) -> _Gradients:
+    """The gradients ``gx``, ``gy`` (H, W) (float32 or float64, kept) interleaved and zero-padded by ``pad``."""
+    height, width = gx.shape
+    pairs = np.empty((height + 2 * pad, width + 2 * pad, 2), dtype=gx.dtype)
+    pairs[:pad], pairs[-pad:], pairs[:, :pad], pairs[:, -pad:] = 0.0, 0.0, 0.0, 0.0
+    cv2.merge([gx, gy], dst=pairs[pad:-pad, pad:-pad])
+    return _Gradients(pairs, pad)
 
 
 def _patch_reach(options: FoerstnerOptions) -> int:
@@ -651,10 +707,18 @@ def _patch_slack(options: FoerstnerOptions) -> float:
 
 
 @functools.lru_cache(maxsize=16)
+def _patch_grid(half: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(P^2,)`` float64 offsets ``ox``, ``oy`` of the patch pixels from its centre, raster order."""
+    o = np.arange(-half, half + 1, dtype=np.float64)
+    oy, ox = (np.ascontiguousarray(a.ravel()) for a in np.meshgrid(o, o, indexing="ij"))
+    ox.flags.writeable = oy.flags.writeable = False
+    return ox, oy
+
+
+@functools.lru_cache(maxsize=16)
 def _moment_basis(half: int, dtype=np.float64) -> np.ndarray:
     """``(P^2, 6)`` monomials ``1, ox, oy, ox^2, ox oy, oy^2`` of the patch offsets, raster order."""
-    o = np.arange(-half, half + 1, dtype=np.float64)
-    oy, ox = (a.ravel() for a in np.meshgrid(o, o, indexing="ij"))
+    ox, oy = _patch_grid(half)
     basis = np.stack([np.ones_like(ox), ox, oy, ox * ox, ox * oy, oy * oy], -1).astype(dtype)
     basis.flags.writeable = False
     return basis
@@ -671,33 +735,19 @@ def _products(gx: np.ndarray, gy: np.ndarray) -> np.ndarray:
     return out
 
 
-def _weights(offset: np.ndarray, half: int, sigma_i: float, dtype=np.float64) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Window weights ``W_k`` ``(N, P, P)`` around ``center = pixel + offset`` and ``r_k = x_k - center``.
-
-    Returns ``wts``, and ``rx (N, 1, P)``, ``ry (N, P, 1)`` (they broadcast to the patch), in ``dtype``.
-    """
-    o = np.arange(-half, half + 1, dtype=dtype)
-    offset = offset.astype(dtype, copy=False)
-    rx = o - offset[:, 0, None]
-    ry = o - offset[:, 1, None]
-    r2 = ry[:, :, None] ** 2 + rx[:, None, :] ** 2
-    scale = dtype(-0.5 / sigma_i**2)
-    wts = np.exp(scale * ry * ry)[:, :, None] * np.exp(scale * rx * rx)[:, None, :]
-    wts *= r2 <= dtype((3.0 * sigma_i) ** 2)
-    return wts, rx[:, None, :], ry[:, :, None]
-
-
-def _system(products: np.ndarray, offset: np.ndarray, half: int, sigma_i: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _system(products: np.ndarray, offset: np.ndarray, half: int, sigma_i: float, wts: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``N``, ``F`` and ``A`` (float64) of the junction estimate (module docstring, 5. and 6.) at ``center = pixel + offset``.
 
     All sums are ``S_p(a, b) = sum_k W_k P_k r_x^a r_y^b`` for the gradient products
     ``P = gx^2, gx gy, gy^2`` (``products (N, 3, P^2)``) and ``a + b <= 2``: one matrix product
     of the weighted products with :func:`_moment_basis` (moments about the centre pixel), then
     the binomial shift to moments about ``center`` (``r = o - offset``, ``|offset| <`` :func:`_patch_slack`).
-    The weights and the moments are computed in the dtype of ``products``.
+    The weights (``wts (N, P^2)`` if given: :func:`_weights_columns` transposed) and the moments
+    are computed in the dtype of ``products``.
     """
     n, dtype = len(products), products.dtype.type
-    wts, _, _ = _weights(offset, half, sigma_i, dtype)
+    if wts is None:
+        wts = _weights_columns(offset, half, sigma_i, dtype).T
     size = products.shape[2]
     m = ((wts.reshape(n, 1, size) * products).reshape(3 * n, size) @ _moment_basis(half, dtype)).reshape(n, 3, 6)
     m = m.astype(np.float64, copy=False)
@@ -733,6 +783,88 @@ def _solve2(m: np.ndarray, rhs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return x, regular
 
 
+def _products_columns(gx: np.ndarray, gy: np.ndarray) -> np.ndarray:
+    """``(3, P^2, N)``: ``gx^2, gx gy, gy^2`` of patch columns ``(P^2, N)``, in their dtype."""
+    out = np.empty((3,) + gx.shape, dtype=gx.dtype)
+    np.multiply(gx, gx, out=out[0])
+    np.multiply(gx, gy, out=out[1])
+    np.multiply(gy, gy, out=out[2])
+    return out
+
+
+def _weights_columns(offset: np.ndarray, half: int, sigma_i: float, dtype=np.float64) -> np.ndarray:
+    """Window weights ``W_k`` around ``center = pixel + offset`` (``offset (N, 2)``) as columns ``(P^2, N)``, in ``dtype``.
+
+    ``W_k = exp(-r_y^2 / 2 sigma_i^2) exp(-r_x^2 / 2 sigma_i^2)`` for ``r_k = x_k - center`` with
+    ``|r_k| <= 3 sigma_i``, else 0; raster order of the patch offsets ``-half..half``. Points last:
+    every product runs along the long axis.
+    """
+    o = np.arange(-half, half + 1, dtype=dtype)[:, None]
+    offset = offset.astype(dtype, copy=False)
+    rx = o - offset[:, 0]  # (P, N)
+    ry = o - offset[:, 1]
+    size = 2 * half + 1
+    n = len(offset)
+    r2 = np.empty((size, size, n), dtype=dtype)
+    np.add((ry**2)[:, None, :], (rx**2)[None, :, :], out=r2)
+    scale = dtype(-0.5 / sigma_i**2)
+    wts = np.empty((size, size, n), dtype=dtype)
+    np.multiply(np.exp(scale * ry * ry)[:, None, :], np.exp(scale * rx * rx)[None, :, :], out=wts)
+    inside = np.less_equal(r2, dtype((3.0 * sigma_i) ** 2), out=r2, casting="unsafe")  # 1 or 0, in dtype
+    wts *= inside
+    return wts.reshape(size * size, n)
+
+
+def _system_columns(gx: np.ndarray, gy: np.ndarray, offset: np.ndarray, half: int, sigma_i: float, newton: bool) -> tuple[np.ndarray, np.ndarray]:
+    """The system of :func:`_system` for patch columns ``gx``, ``gy`` ``(P^2, N)``: ``(M (2, 2, N), F (2, N))``, float64.
+
+    ``M`` is ``A`` (``newton``) or ``N``; only what that needs is computed, by the same arithmetic
+    as :func:`_system`: in float32 the same values (the moments are the same BLAS product, passed
+    the transposed operand); in float64 BLAS may sum in another order (a relative 1e-16).
+    """
+    n, dtype = gx.shape[1], gx.dtype.type
+    weighted = _products_columns(gx, gy)
+    # centred windows (the first iteration) share one column of weights
+    weighted *= _weights_columns(offset if offset.any() else offset[:1], half, sigma_i, dtype)
+    # (3, N, 6): the same matrix product as :func:`_system` (the transposed operand is passed to BLAS as such)
+    m = np.matmul(np.swapaxes(weighted, 1, 2), _moment_basis(half, dtype)).astype(np.float64, copy=False)
+    dx, dy = offset[:, 0], offset[:, 1]
+    m0, mx, my = m[..., 0], m[..., 1], m[..., 2]
+    xx, xy, yy = 0, 1, 2
+    f = np.empty((2, n))
+    s10 = mx[:2] - dx * m0[:2]  # xx, xy
+    s01 = my[1:] - dy * m0[1:]  # xy, yy
+    f[0], f[1] = s10[xx] + s01[0], s10[xy] + s01[1]
+    mat = np.empty((2, 2, n))
+    if not newton:
+        mat[0, 0], mat[0, 1], mat[1, 0], mat[1, 1] = m0[xx], m0[xy], m0[xy], m0[yy]
+        return mat, f
+    dxdx, dxdy, dydy = dx * dx, dx * dy, dy * dy
+    s20 = m[:2, :, 3] - 2.0 * dx * mx[:2] + dxdx * m0[:2]  # xx, xy
+    s11 = m[..., 4] - dx * my - dy * mx + dxdy * m0
+    s02 = m[1:, :, 5] - 2.0 * dy * my[1:] + dydy * m0[1:]  # xy, yy
+    c = sigma_i**2
+    mat[0, 0] = m0[xx] - (s20[xx] + s11[xy]) / c
+    mat[0, 1] = m0[xy] - (s11[xx] + s02[0]) / c
+    mat[1, 0] = m0[xy] - (s20[xy] + s11[yy]) / c
+    mat[1, 1] = m0[yy] - (s11[xy] + s02[1]) / c
+    return mat, f
+
+
+def _solve2_columns(m: np.ndarray, rhs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_solve2` for ``m (2, 2, N)`` and ``rhs (2, N)``: ``m^-1 rhs (N, 2)`` (0 where singular), and where ``m`` is regular."""
+    det = m[0, 0] * m[1, 1] - m[0, 1] * m[1, 0]
+    scale = np.maximum(np.abs(m[0, 0]) + np.abs(m[1, 1]), 1e-300)
+    regular = np.abs(det) > 1e-12 * scale * scale
+    safe = np.where(regular, det, 1.0)
+    x = np.empty((rhs.shape[1], 2))
+    x[:, 0] = m[1, 1] * rhs[0] - m[0, 1] * rhs[1]
+    x[:, 1] = m[0, 0] * rhs[1] - m[1, 0] * rhs[0]
+    x /= safe[:, None]
+    x[~regular] = 0.0
+    return x, regular
+
+
 def _iterate(grads: _Gradients, pixels: np.ndarray, options: FoerstnerOptions) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The iteration of the sub-pixel estimate from the maxima ``pixels (N, 2)``, in the dtype of the gradients.
 
@@ -749,34 +881,45 @@ def _iterate(grads: _Gradients, pixels: np.ndarray, options: FoerstnerOptions) -
     ok : (N,) the systems stayed regular and the point did not drift away
     step : (N,) length of the last step, pixels
     """
-    half, slack, dtype = options.window_radius, _patch_slack(options), grads.gx.dtype.type
+    half, slack = options.window_radius, _patch_slack(options)
+    n = len(pixels)
+    if n % _ALIASED_COLUMNS == 0:  # copies of the last point, dropped at the end (results are per point)
+        pixels = np.concatenate([pixels, np.repeat(pixels[-1:], _EXTRA_COLUMNS, axis=0)])
     center = pixels.astype(np.float64)
     ok = np.ones(len(pixels), dtype=bool)
     step_norm = np.zeros(len(pixels))
     limit = options.max_shift + 0.5
-    active = np.arange(len(pixels))
-    window = pixels.copy()
-    products = _products(*grads.gather(window, half, dtype))
+    # the state of the active points (compacted together): indices, maxima, estimates, patch centres, patches
+    active, pix, x, window = np.arange(len(pixels)), pixels, center.copy(), pixels.copy()
+    ok_a, norm = ok.copy(), step_norm.copy()
+    gx, gy = grads.gather_columns(window, half)
     for it in range(SUBPIXEL_ITERATIONS):
-        x = center[active]
-        moved = np.abs(x - window).max(axis=1) >= slack
+        d = np.abs(x - window)
+        moved = np.maximum(d[:, 0], d[:, 1]) >= slack
         if moved.any():
             window[moved] = np.round(x[moved]).astype(np.int64)
-            products[moved] = _products(*grads.gather(window[moved], half, dtype))
-        nmat, f, a = _system(products, x - window, half, options.sigma_i)
-        step, regular = _solve2(nmat if it < _FIXED_POINT_ITERATIONS else a, f)
-        shift = x + step - pixels[active]
-        held = (np.abs(shift) > limit).any(axis=1)
-        ok[active] &= regular & ~(held & (it >= _DRIFT_ITERATIONS))
-        center[active] = pixels[active] + np.clip(shift, -limit, limit)
+            both = grads.split(grads.gather_rows(window[moved], half))
+            gx[:, moved], gy[:, moved] = both[..., 0].T, both[..., 1].T
+        mat, f = _system_columns(gx, gy, x - window, half, options.sigma_i, it >= _FIXED_POINT_ITERATIONS)
+        step, regular = _solve2_columns(mat, f)
+        shift = x + step - pix
+        dist = np.abs(shift)
+        held = np.maximum(dist[:, 0], dist[:, 1]) > limit
+        ok_a &= regular & ~(held & (it >= _DRIFT_ITERATIONS))
+        x = pix + np.minimum(np.maximum(shift, -limit), limit)
         norm = np.hypot(step[:, 0], step[:, 1])
-        step_norm[active] = norm
-        moving = (norm > _SETTLED_PX) & ok[active]
+        moving = (norm > _SETTLED_PX) & ok_a
         if not moving.all():
-            active, window, products = active[moving], window[moving], products[moving]
+            done = np.flatnonzero(~moving)
+            at = active[done]
+            center[at], ok[at], step_norm[at] = x[done], ok_a[done], norm[done]
+            keep = np.flatnonzero(moving)
+            active, pix, x, window, ok_a, norm = (v[keep] for v in (active, pix, x, window, ok_a, norm))
             if len(active) == 0:
                 break
-    return center, ok, step_norm
+            gx, gy = np.take(gx, keep, axis=1), np.take(gy, keep, axis=1)
+    center[active], ok[active], step_norm[active] = x, ok_a, norm
+    return center[:n], ok[:n], step_norm[:n]
 
 
 def _polish(grads: _Gradients, center: np.ndarray, options: FoerstnerOptions) -> tuple[np.ndarray, np.ndarray]:
@@ -792,8 +935,8 @@ def _polish(grads: _Gradients, center: np.ndarray, options: FoerstnerOptions) ->
     todo = np.arange(len(center))
     for _ in range(_POLISH_ITERATIONS):
         window = np.round(center[todo]).astype(np.int64)
-        _, f, a = _system(_products(*grads.gather(window, half)), center[todo] - window, half, options.sigma_i)
-        step, regular = _solve2(a, f)
+        a, f = _system_columns(*grads.gather_columns(window, half, np.float64), center[todo] - window, half, options.sigma_i, True)
+        step, regular = _solve2_columns(a, f)
         norm = np.hypot(step[:, 0], step[:, 1])
         near = regular & (norm <= _CONVERGENCE_PX)
         center[todo[near]] += step[near]
@@ -828,10 +971,14 @@ class _Junction:
     gx: np.ndarray  # (N, P, P) gradient patches
     gy: np.ndarray
     wts: np.ndarray  # (N, P, P) weights W_k
-    rx: np.ndarray  # (N, 1, P) and (N, P, 1): r_k = x_k - center
-    ry: np.ndarray
+    offset: np.ndarray  # (N, 2) estimate - centre pixel of the patch
     n: np.ndarray  # (N, 2, 2) sum W g g^T
     a: np.ndarray  # (N, 2, 2) A = -dF/dcenter
+
+    def r(self) -> tuple[np.ndarray, np.ndarray]:
+        """``r_k = x_k - center``: ``rx``, ``ry`` ``(N, P^2)`` (raster order)."""
+        ox, oy = _patch_grid(self.gx.shape[-1] // 2)
+        return ox - self.offset[:, 0, None], oy - self.offset[:, 1, None]
 
 
 def _junction(grads: _Gradients, center: np.ndarray, options: FoerstnerOptions) -> _Junction:
@@ -840,9 +987,9 @@ def _junction(grads: _Gradients, center: np.ndarray, options: FoerstnerOptions) 
     pixels = np.round(center).astype(np.int64)
     gx, gy = grads.gather(pixels, half)
     offset = center - pixels
-    nmat, _, a = _system(_products(gx, gy), offset, half, options.sigma_i)
-    wts, rx, ry = _weights(offset, half, options.sigma_i)
-    return _Junction(gx, gy, wts, rx, ry, nmat, a)
+    wts = np.ascontiguousarray(_weights_columns(offset, half, options.sigma_i).T)
+    nmat, _, a = _system(_products(gx, gy), offset, half, options.sigma_i, wts)
+    return _Junction(gx, gy, wts.reshape(gx.shape), offset, nmat, a)
 
 
 @functools.lru_cache(maxsize=32)
@@ -878,16 +1025,18 @@ def _covariance_unit(j: _Junction, filters: tuple[np.ndarray, np.ndarray]) -> tu
     (Toeplitz) matrices of the 1-D kernels, in float32 (a relative error of about 1e-6 in ``cov``).
     """
     n, size = len(j.gx), j.gx.shape[-1]
-    rx = np.broadcast_to(j.rx, (n, size, size))
-    ry = np.broadcast_to(j.ry, (n, size, size))
-    wgx, wgy = j.wts * j.gx, j.wts * j.gy
-    wgr = wgx * rx + wgy * ry
+    rx, ry = j.r()  # (N, P^2): flat, so that every product runs along the long axis
+    wgx, wgy = (j.wts * j.gx).reshape(n, size * size), (j.wts * j.gy).reshape(n, size * size)
     # U[:, a, c] = dF_a / dg_c = W g_a r_c + delta_ac W g^T r
     u = np.empty((n, 2, 2, size, size), dtype=np.float32)
-    np.add(wgx * rx, wgr, out=u[:, 0, 0], casting="same_kind")
-    np.multiply(wgx, ry, out=u[:, 0, 1], casting="same_kind")
-    np.multiply(wgy, rx, out=u[:, 1, 0], casting="same_kind")
-    np.add(wgy * ry, wgr, out=u[:, 1, 1], casting="same_kind")
+    flat = u.reshape(n, 2, 2, size * size)
+    np.multiply(wgx, ry, out=flat[:, 0, 1], casting="same_kind")
+    np.multiply(wgy, rx, out=flat[:, 1, 0], casting="same_kind")
+    wgx *= rx  # W gx rx
+    wgy *= ry
+    wgr = np.add(wgx, wgy, out=rx)
+    np.add(wgx, wgr, out=flat[:, 0, 0], casting="same_kind")
+    np.add(wgy, wgr, out=flat[:, 1, 1], casting="same_kind")
     smooth, deriv = (k.astype(np.float32) for k in filters)
     v = _convolve_patches(u[:, :, 0], deriv, smooth) + _convolve_patches(u[:, :, 1], smooth, deriv)
     v = v.reshape(n, 2, v.shape[-2] * v.shape[-1])
@@ -936,20 +1085,31 @@ def detect(
     options = FoerstnerOptions() if options is None else options
     if not isinstance(options, FoerstnerOptions):
         raise ValueError(f"options: expected FoerstnerOptions, got {type(options).__name__}")
-    arr, lo, hi = _as_gray(gray)
+    checked = _as_gray(gray)
     level = _check_int("level", level, 0)
     if noise_sigma is not None:
         noise_sigma = _check_nonnegative("noise_sigma", noise_sigma)
+    return _detect(checked, options, noise_sigma, noise_kernel, level)
+
+
+def _detect(checked: tuple[np.ndarray, float, float], options: FoerstnerOptions, noise_sigma: float | None, noise_kernel, level: int) -> Points:
+    """:func:`detect` of an image checked by :func:`_as_gray` (``(image, min, max)``), the other arguments checked."""
+    arr, lo, hi = checked
     filters = noise_filters(options.sigma_d, noise_kernel)
     height, width = arr.shape
     if lo == hi:
         log.info("foerstner: level %d (%d x %d px) is constant (value %g): no points", level, width, height, lo)
         return Points.empty(level)
-    sigma_n = max(estimate_noise(arr) if noise_sigma is None else noise_sigma, options.noise_floor)
+    sigma_n = max(_estimate_noise(arr) if noise_sigma is None else noise_sigma, options.noise_floor)
     w_min = options.precision_factor * noise_w(sigma_n, options.sigma_d, noise_kernel)
 
-    grads = _padded_gradients(arr.astype(np.float32), options.sigma_d, _patch_reach(options))
-    rows, cols, w, q = _candidates(grads, w_min, options)
+    gray32 = arr.astype(np.float32)
+    gx, gy = np.empty_like(gray32), np.empty_like(gray32)
+    _gradients_into(gray32, options.sigma_d, gx, gy)
+    del gray32
+    rows, cols, w, q = _candidates(gx, gy, w_min, options)
+    grads = _padded_gradients(gx, gy, _patch_reach(options))
+    del gx, gy
     if len(rows) == 0:
         log.info(
             "foerstner: level %d (%d x %d px): no maximum passes q >= %.2f and w >= %.3g (noise %.3g)",
@@ -967,13 +1127,13 @@ def detect(
     return Points(xy, level, cov, orientation, w[keep], q[keep])
 
 
-def _candidates(grads: _Gradients, w_min: float, options: FoerstnerOptions) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def _candidates(gx: np.ndarray, gy: np.ndarray, w_min: float, options: FoerstnerOptions) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Rows, columns, ``w`` and ``q`` of the maxima passing the thresholds and the border, strongest first.
 
-    The maps are computed in float32 (the dtype of the gradients); ``w`` and ``q`` of the
-    candidates are returned as float64.
+    The maps are computed in the dtype of the gradients ``gx``, ``gy`` (H, W) (float32); ``w`` and
+    ``q`` of the candidates are returned as float64.
     """
-    nxx, nxy, nyy = _tensor(*grads.inner, options.sigma_i)
+    nxx, nxy, nyy = _tensor(gx, gy, options.sigma_i)
     w_map = _w_map(nxx, nxy, nyy)
     rows, cols = _maxima(w_map, options.nms_radius, w_min, options.effective_border)
     w = w_map[rows, cols].astype(np.float64)
@@ -997,6 +1157,7 @@ def _accept(grads: _Gradients, pixels: np.ndarray, shape: tuple[int, int], sigma
     """
     height, width = shape
     xy, cov, orientation, keep = np.zeros((0, 2)), np.zeros((0, 2, 2)), np.zeros(0), np.zeros(0, dtype=np.int64)
+    kept = _KeptPoints(shape)
     for start in range(0, len(pixels), _CHUNK):
         chunk = pixels[start : start + _CHUNK]
         center, ok = _refine(grads, chunk, options)
@@ -1007,18 +1168,62 @@ def _accept(grads: _Gradients, pixels: np.ndarray, shape: tuple[int, int], sigma
         cov_unit, regular = _covariance_unit(j, filters)
         part_cov = cov_unit * sigma_n**2
         ok = regular & (np.linalg.eigvalsh(part_cov)[:, 1] <= options.max_std**2)
+        unique = ~kept.duplicates(center[ok])
+        ok[ok] = unique
+        kept.add(center[ok])
         xy = np.concatenate([xy, center[ok]])
         cov = np.concatenate([cov, part_cov[ok]])
         orientation = np.concatenate([orientation, _orientation(j)[ok]])
         keep = np.concatenate([keep, start + index[ok]])
-        pairs = cKDTree(xy).query_pairs(DUPLICATE_DISTANCE, output_type="ndarray")
-        unique = np.ones(len(xy), dtype=bool)
-        unique[pairs[:, 1]] = False  # pairs (i, j) have i < j: j is the weaker
-        xy, cov, orientation, keep = xy[unique], cov[unique], orientation[unique], keep[unique]
         if len(xy) >= options.max_points:
             break
     n = options.max_points
     return xy[:n], cov[:n], orientation[:n], keep[:n]
+
+
+class _KeptPoints:
+    """The accepted points, hashed into cells of :data:`DUPLICATE_DISTANCE` for the duplicate test.
+
+    Two points closer than the distance lie in the same or in neighbouring cells; the kept points
+    are kept sorted by cell.
+    """
+
+    _NEIGHBOURS = np.array([(dx, dy) for dx in (-1, 0, 1) for dy in (-1, 0, 1)])
+
+    def __init__(self, shape: tuple[int, int]) -> None:
+        self.rows = int(math.ceil((shape[0] + 1) / DUPLICATE_DISTANCE)) + 4  # cells per column, with a margin
+        self.keys = np.zeros(0, dtype=np.int64)
+        self.xy = np.zeros((0, 2))
+
+    def _cells(self, xy: np.ndarray) -> np.ndarray:
+        return np.floor(xy / DUPLICATE_DISTANCE).astype(np.int64) + 2
+
+    def duplicates(self, xy: np.ndarray) -> np.ndarray:
+        """Which of the points ``xy (M, 2)`` (strongest first) lie within :data:`DUPLICATE_DISTANCE` of a
+        kept point or of a stronger one of them (those are dropped)."""
+        dup = np.zeros(len(xy), dtype=bool)
+        if len(xy) == 0:
+            return dup
+        if len(self.keys):
+            cells = self._cells(xy)[:, None, :] + self._NEIGHBOURS  # (M, 9, 2)
+            query = (cells[..., 0] * self.rows + cells[..., 1]).ravel()
+            lo, hi = np.searchsorted(self.keys, query, "left"), np.searchsorted(self.keys, query, "right")
+            count = hi - lo
+            if count.any():
+                which = np.repeat(np.arange(len(query)) // len(self._NEIGHBOURS), count)
+                other = np.repeat(lo - np.cumsum(count) + count, count) + np.arange(count.sum())
+                d = np.hypot(*(xy[which] - self.xy[other]).T)
+                dup[which[d <= DUPLICATE_DISTANCE]] = True
+        pairs = cKDTree(xy).query_pairs(DUPLICATE_DISTANCE, output_type="ndarray")
+        dup[pairs[:, 1]] = True  # pairs (i, j) have i < j: j is the weaker
+        return dup
+
+    def add(self, xy: np.ndarray) -> None:
+        """Keep the points ``xy (M, 2)``."""
+        cells = self._cells(xy)
+        keys = np.concatenate([self.keys, cells[:, 0] * self.rows + cells[:, 1]])
+        order = np.argsort(keys, kind="stable")
+        self.keys, self.xy = keys[order], np.concatenate([self.xy, xy])[order]
 
 
 def detect_pyramid(pyramid: Pyramid, options: FoerstnerOptions | None = None, *, noise_sigma: float | None = None) -> list[Points]:
@@ -1044,16 +1249,16 @@ def detect_pyramid(pyramid: Pyramid, options: FoerstnerOptions | None = None, *,
     if not isinstance(pyramid, Pyramid):
         raise ValueError(f"pyramid: expected a Pyramid, got {type(pyramid).__name__}")
     options = FoerstnerOptions() if options is None else options
+    if not isinstance(options, FoerstnerOptions):
+        raise ValueError(f"options: expected FoerstnerOptions, got {type(options).__name__}")
+    checked = None  # level 0 checked once, for the noise estimate and its points
     if noise_sigma is None:
-        noise_sigma = estimate_noise(pyramid[0])
+        checked = _as_gray(pyramid[0])
+        noise_sigma = _estimate_noise(checked[0])
     noise_sigma = _check_nonnegative("noise_sigma", noise_sigma)
-    return [
-        detect(
-            image,
-            options.for_level(image.shape),
-            noise_sigma=noise_sigma,
-            noise_kernel=pyramid_noise_kernel(level, pyramid.sigma),
-            level=level,
-        )
-        for level, image in enumerate(pyramid.levels)
-    ]
+    points = []
+    for level, image in enumerate(pyramid.levels):
+        level_checked = checked if level == 0 and checked is not None else _as_gray(image)
+        kernel = pyramid_noise_kernel(level, pyramid.sigma)
+        points.append(_detect(level_checked, options.for_level(image.shape), noise_sigma, kernel, level))
+    return points

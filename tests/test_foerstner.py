@@ -23,6 +23,7 @@ import pytest
 from scipy.ndimage import convolve
 from scipy.signal import convolve2d
 
+import matching.foerstner as foerstner
 from matching.foerstner import (
     DUPLICATE_DISTANCE,
     NOISE_SAMPLE_PIXELS,
@@ -631,3 +632,155 @@ def test_noise_estimate_of_a_large_image_is_sampled():
     full = 1.4826 * np.median(np.abs(response[g2 <= np.median(g2)])) / 6.0
     assert abs(full / sigma - 1.0) < 0.01
     assert abs(sampled / full - 1.0) < 0.02
+
+
+# ---------------------------------------------------------------------------- batched internals
+
+
+def _texture_gradients(texture, shape=(160, 224), seed=12):
+    """Float32 gradients of a noisy texture, as :func:`detect` computes them."""
+    image = render(texture, shape) + np.random.default_rng(seed).normal(0.0, 2.0 * GREY, shape)
+    gray32 = image.astype(np.float32)
+    gx, gy = np.empty_like(gray32), np.empty_like(gray32)
+    foerstner._gradients_into(gray32, 0.7, gx, gy)
+    return image, gx, gy
+
+
+def test_patch_gathers_are_the_padded_gradients(texture):
+    """Both gathers return exactly the zero-padded gradients around each pixel, also beyond the image edge."""
+    _, gx, gy = _texture_gradients(texture)
+    pad, half = 12, 6
+    grads = foerstner._padded_gradients(gx, gy, pad)
+    rng = np.random.default_rng(13)
+    h, w = gx.shape
+    centers = np.stack([rng.integers(-pad + half, w + pad - half, 300), rng.integers(-pad + half, h + pad - half, 300)], -1)
+    px, py = np.pad(gx, pad), np.pad(gy, pad)
+    ref_x = np.stack([px[y + pad - half : y + pad + half + 1, x + pad - half : x + pad + half + 1] for x, y in centers])
+    ref_y = np.stack([py[y + pad - half : y + pad + half + 1, x + pad - half : x + pad + half + 1] for x, y in centers])
+    a, b = grads.gather(centers, half)
+    assert a.dtype == np.float64 and a.shape == (300, 13, 13)
+    np.testing.assert_array_equal(a, ref_x)
+    np.testing.assert_array_equal(b, ref_y)
+    c, d = grads.gather_columns(centers, half)
+    assert c.dtype == np.float32 and c.shape == (169, 300)
+    np.testing.assert_array_equal(c, ref_x.reshape(300, -1).T)
+    np.testing.assert_array_equal(d, ref_y.reshape(300, -1).T)
+    assert np.abs(ref_x).max() > 0.01  # patches with signal, and zeros beyond the edge
+    assert (ref_x == 0.0).mean() > 0.01
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_window_weights_and_batched_system(dtype):
+    """The weights are the truncated Gaussian of the module docstring; the batched (points last) system
+    is :func:`_system` (to the last bit in float32, within 1e-13 in float64), for both the fixed-point
+    and the Newton matrix."""
+    rng = np.random.default_rng(14)
+    n, half, sigma_i = 257, 6, 2.0
+    offset = rng.uniform(-0.99, 0.99, (n, 2))
+    wts = foerstner._weights_columns(offset, half, sigma_i, dtype)
+    assert wts.dtype == dtype and wts.shape == (169, n)
+    o = np.arange(-half, half + 1, dtype=np.float64)
+    oy, ox = (a.ravel() for a in np.meshgrid(o, o, indexing="ij"))
+    r2 = (ox[:, None] - offset[:, 0]) ** 2 + (oy[:, None] - offset[:, 1]) ** 2
+    ref = np.exp(-0.5 * r2 / sigma_i**2) * (r2 <= (3.0 * sigma_i) ** 2)
+    np.testing.assert_allclose(wts, ref, rtol=2e-6 if dtype == np.float32 else 1e-14, atol=0.0)
+    assert 100 < (ref > 0).sum(axis=0).min() <= (ref > 0).sum(axis=0).max() < 169  # the disk cuts the corners
+
+    gx, gy = rng.normal(0.0, 1.0, (2, 169, n)).astype(dtype)
+    nmat, f, a = foerstner._system(foerstner._products(gx.T.reshape(n, 13, 13), gy.T.reshape(n, 13, 13)), offset, half, sigma_i)
+    fixed, f1 = foerstner._system_columns(gx, gy, offset, half, sigma_i, False)
+    newton, f2 = foerstner._system_columns(gx, gy, offset, half, sigma_i, True)
+    # float32: the same BLAS products, so the same bits; float64: BLAS may split the sums otherwise
+    same = np.testing.assert_array_equal if dtype == np.float32 else lambda u, v: np.testing.assert_allclose(u, v, rtol=1e-13)
+    same(fixed.transpose(2, 0, 1), nmat)
+    same(newton.transpose(2, 0, 1), a)
+    same(f1.T, f)
+    same(f2.T, f)
+    assert np.abs(a - nmat).max() > 1e-3 * np.abs(nmat).max()  # the Newton matrix is another one
+    x, regular = foerstner._solve2_columns(newton, f2)
+    y, regular2 = foerstner._solve2(newton.transpose(2, 0, 1), f2.T)
+    np.testing.assert_array_equal(x, y)
+    np.testing.assert_array_equal(regular, regular2)
+    assert regular.all()
+
+
+def test_w_map_in_bands_equals_the_formula():
+    """Several bands of rows (and a last short one): the same values as the formula on the whole map."""
+    rng = np.random.default_rng(15)
+    shape = (700, 1000)
+    assert shape[0] * shape[1] > 2 * foerstner._BAND_ELEMENTS
+    g = rng.normal(size=(4,) + shape)  # sums of two gradient products: positive semi-definite
+    nxx, nxy, nyy = g[0] ** 2 + g[2] ** 2, g[0] * g[1] + g[2] * g[3], g[1] ** 2 + g[3] ** 2
+    nxx[:5, :7] = nxy[:5, :7] = nyy[:5, :7] = 0.0  # tr N = 0 gives w = 0
+    det = np.maximum(nxx * nyy - nxy * nxy, 0.0)
+    ref = det / np.maximum(nxx + nyy, np.finfo(np.float64).tiny)
+    for dtype in (np.float64, np.float32):
+        w = foerstner._w_map(*(a.astype(dtype) for a in (nxx, nxy, nyy)))
+        assert w.dtype == dtype
+        np.testing.assert_allclose(w, ref, rtol=0 if dtype == np.float64 else 1e-4, atol=1e-6 if dtype == np.float32 else 0)
+    assert (ref[:5, :7] == 0).all() and ref.min() >= 0.0 and ref.max() > 1.0
+
+
+@pytest.mark.parametrize("radius, border", [(2, 4), (2, 0), (1, 1), (3, 2)])
+def test_maxima_with_plateaus_match_a_direct_suppression(radius, border):
+    """Quantized values make plateaus: the first pixel in raster order of each is kept, as a direct loop does."""
+    rng = np.random.default_rng(16)
+    w = np.round(rng.uniform(0.0, 1.0, (60, 80)) * 12.0) / 12.0
+    rows, cols = foerstner._maxima(w.astype(np.float32), radius, 0.2, border)
+    h, wd = w.shape
+    expected = []
+    for y in range(border, h - border):
+        for x in range(border, wd - border):
+            if w[y, x] < 0.2 or w[y, x] <= 0.0:
+                continue
+            best = True
+            for oy in range(-radius, radius + 1):
+                for ox in range(-radius, radius + 1):
+                    yy, xx = y + oy, x + ox
+                    if (oy, ox) == (0, 0) or ox * ox + oy * oy > radius * radius or not (0 <= yy < h and 0 <= xx < wd):
+                        continue
+                    earlier = oy < 0 or (oy == 0 and ox < 0)
+                    if w[yy, xx] > w[y, x] or (earlier and w[yy, xx] == w[y, x]):
+                        best = False
+            if best:
+                expected.append((y, x))
+    assert len(expected) > 50
+    np.testing.assert_array_equal(np.stack([rows, cols], -1), np.array(expected))
+
+
+def test_refinement_is_per_point_and_independent_of_the_batch(texture):
+    """A batch of a multiple of 512 maxima (padded inside) gives each point what a larger batch gives it."""
+    image, gx, gy = _texture_gradients(texture, (256, 320))
+    options = FoerstnerOptions()
+    rows, cols, _, _ = foerstner._candidates(gx, gy, 1e-7, options)
+    assert len(rows) > 600
+    grads = foerstner._padded_gradients(gx, gy, foerstner._patch_reach(options))
+    pixels = np.stack([cols, rows], -1)
+    a_center, a_ok = foerstner._refine(grads, pixels[:512], options)
+    b_center, b_ok = foerstner._refine(grads, pixels[:601], options)
+    np.testing.assert_array_equal(a_ok, b_ok[:512])
+    np.testing.assert_array_equal(a_center[a_ok], b_center[:512][a_ok])
+    assert 0.3 < a_ok.mean() < 0.95
+
+
+def test_duplicates_across_chunks_match_a_test_of_all_pairs():
+    """Points added chunk by chunk (strongest first): a point within DUPLICATE_DISTANCE of a kept or a
+    stronger point of its chunk is dropped, as a test of all pairs of the kept and new points drops it."""
+    rng = np.random.default_rng(17)
+    shape = (40, 60)
+    kept = foerstner._KeptPoints(shape)
+    reference = np.zeros((0, 2))
+    dropped = 0
+    for _ in range(6):
+        xy = rng.uniform(-0.5, [shape[1] - 0.5, shape[0] - 0.5], (150, 2))
+        xy[1::7] = xy[::7][: len(xy[1::7])] + rng.uniform(-0.4, 0.4, (len(xy[1::7]), 2))  # near pairs
+        dup = kept.duplicates(xy)
+        kept.add(xy[~dup])
+        both = np.concatenate([reference, xy])
+        d = np.linalg.norm(both[:, None] - both[None], axis=2)
+        first = ~np.any(np.triu(d <= DUPLICATE_DISTANCE, 1), axis=0)
+        np.testing.assert_array_equal(~dup, first[len(reference):])
+        reference = both[first]
+        dropped += dup.sum()
+    assert len(reference) == len(kept.xy) and dropped > 100
+    np.testing.assert_array_equal(np.sort(kept.xy, axis=0), np.sort(reference, axis=0))
