@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -171,3 +173,57 @@ def test_outliers_in_noise_free_data_are_removed_and_the_poses_come_back_exactly
     assert np.abs(err[:, :3]).max() < 1e-9  # radians
     assert np.abs(err[:, 3:]).max() < 1e-8
     assert result.sigma0 < 1e-8
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_loose_robust_rounds_remove_the_same_outliers_and_reach_the_same_estimate(seed):
+    """``robust_function_tolerance`` loosens only the rounds that decide the outliers: the last
+    round of least squares on the kept observations gives the same estimate with fewer solves."""
+    scene = make_scene(SceneOptions(n_cameras=8, n_points=400, layout="sequence", noise_px=0.5, outlier_fraction=0.2), seed)
+    problem = problem_from_scene(scene)
+    is_out = scene.outlier[problem.point_index, problem.image_index]
+    start = perturb_problem(problem, np.random.default_rng(seed), rotation_deg=0.2, center_sigma=0.02, point_sigma=0.02, keep_images=[0, 1])
+    options = BundleOptions(loss="cauchy", loss_scale=1.0, outlier_threshold=4.0, compute_covariance=True)
+    strict = bundle_adjust(start, options)
+    loose = bundle_adjust(start, replace(options, robust_function_tolerance=1e-4))
+    assert strict.success and loose.success
+    assert 0 < loose.iterations < strict.iterations
+    assert (strict.inlier != loose.inlier).sum() <= 2
+    assert (~loose.inlier & is_out).sum() >= 0.98 * is_out.sum()
+    assert (~loose.inlier & ~is_out).sum() <= 0.01 * (~is_out).sum()
+    assert loose.sigma0 == pytest.approx(strict.sigma0, rel=0.01) and loose.sigma0 == pytest.approx(0.5, rel=0.1)
+    truth = problem.with_state(poses=scene.cams_from_world, points=scene.points3D)
+    std = np.sqrt(np.diagonal(strict.covariance.poses, axis1=1, axis2=2))
+    free = ~strict.pose_fixed
+    strict_err = pose_errors(strict, truth)[free] / std[free]
+    loose_err = pose_errors(loose, truth)[free] / std[free]
+    assert 0.5 < np.sqrt(np.mean(loose_err**2)) < 1.5
+    assert np.abs(loose_err - strict_err).max() < 0.1  # a tenth of a standard deviation
+
+
+def test_an_outlier_point_running_off_to_infinity_is_removed():
+    """Two outlying observations of a two-view point: the point runs off towards infinity, where
+    its linearization "explains" any residual; it is judged by its residual and dropped, and the
+    estimate is not pulled (seed 2 of the scene above, whose point 97 is such a point)."""
+    scene = make_scene(SceneOptions(n_cameras=8, n_points=400, layout="sequence", noise_px=0.5, outlier_fraction=0.2), 2)
+    problem = problem_from_scene(scene)
+    obs = np.flatnonzero(problem.point_index == 97)
+    assert len(obs) == 2 and scene.outlier[97, problem.image_index[obs]].all()
+    start = perturb_problem(problem, np.random.default_rng(2), rotation_deg=0.2, center_sigma=0.02, point_sigma=0.02, keep_images=[0, 1])
+    for tolerance in (None, 1e-4):
+        result = bundle_adjust(start, BundleOptions(loss="cauchy", loss_scale=1.0, outlier_threshold=4.0,
+                                                    robust_function_tolerance=tolerance))
+        # the observation that does not fit is removed, the point is left with one and not used
+        assert result.inlier[obs].sum() <= 1 and not result.point_valid[97]
+        assert result.sigma0 == pytest.approx(0.5, rel=0.1)
+        kept = result.inlier & result.point_valid[problem.point_index]
+        residual = np.linalg.norm(result.problem.reprojection_residuals()[kept], axis=1)
+        assert 0.1 < np.sqrt(np.mean(residual**2)) < 1.0
+
+
+def test_robust_function_tolerance_is_validated():
+    with pytest.raises(ValueError, match="robust_function_tolerance"):
+        BundleOptions(robust_function_tolerance=-1e-4)
+    with pytest.raises(ValueError, match="robust_function_tolerance"):
+        BundleOptions(robust_function_tolerance=float("nan"))
+    assert BundleOptions().robust_function_tolerance is None

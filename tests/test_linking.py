@@ -28,7 +28,7 @@ from sfm.orientation import (
     triplet_inputs,
 )
 from sfm.orientation.block import adjust_block, select_observations
-from sfm.orientation.linking import weighted_similarity
+from sfm.orientation.linking import LINK_ROBUST_TOLERANCE, weighted_similarity
 from sfm.orientation.tracks import node_keys, shared_points
 from sfm.synthetic import SceneOptions, make_scene
 
@@ -314,3 +314,26 @@ def test_link_fails_when_sigma0_rises_and_adjustment_fails_without_exceptions(tr
     adjusted = adjust_block(tiny)
     assert not adjusted.success and adjusted.block is None
     assert adjusted.reason.startswith("bundle adjustment: ")
+
+
+def test_loose_robust_rounds_of_the_links_give_the_same_block_with_fewer_solves(ten):
+    """The links' robust rounds stop at LINK_ROBUST_TOLERANCE; with the solver's tolerance in
+    every round the linked block is as close to the truth (a few observations are decided
+    differently, which moves the centres by a part of their error)."""
+    scene, result = ten
+    assert LinkOptions().adjust.robust_function_tolerance == LINK_ROBUST_TOLERANCE
+    strict = link_blocks([m.block for m in result.models if m.success], LinkOptions(adjust=AdjustOptions()))
+    assert len(strict.blocks) == 1
+    loose_block, strict_block = result.blocks[0], strict.blocks[0]
+    assert loose_block.images.tolist() == strict_block.images.tolist() == list(range(10))
+    solves = [sum(link["bundle"]["iterations"] for link in links) for links in (result.report["links"], strict.links)]
+    assert 0 < solves[0] < 0.7 * solves[1]
+    _, centre_strict, _ = aligned_errors(strict_block, scene)
+    _, centre_loose, _ = aligned_errors(loose_block, scene)
+    shift = np.linalg.norm(loose_block.centers() - strict_block.centers(), axis=1)  # the same datum
+    assert shift.max() < 0.5 * centre_strict.max()
+    assert 1e-4 < centre_loose.max() < min(0.01, 1.25 * centre_strict.max())
+    assert np.median(centre_loose) < 1.25 * np.median(centre_strict)
+    assert loose_block.sigma0 == pytest.approx(strict_block.sigma0, rel=0.02)
+    with pytest.raises(ValueError, match="robust_function_tolerance"):
+        AdjustOptions(robust_function_tolerance=0.0)

@@ -27,7 +27,8 @@ Schur complement over the points
     (3x3 Cholesky ``V = L L^T`` and ``M = L^-1``, elementwise over the points), ``B = W M^T``,
     and ``sum_p W_p V_p^-1 W_p^T = B B^T`` is accumulated by chunks of points whose cameras
     overlap (points sorted by their first and last image): each chunk scatters its ``B``
-    blocks into a small dense matrix whose product with its transpose is one BLAS call.
+    blocks into a small dense matrix whose product with its transpose is one BLAS call
+    (the matrices of consecutive chunks are filled by one scatter, a :class:`Batch`).
 
 Memory layout
     Per-observation arrays keep the observation axis last (``r : (2, N)``,
@@ -53,6 +54,8 @@ MIN_DIAGONAL = 1e-6
 MAX_DIAGONAL = 1e32
 #: Target number of observations per chunk of the Schur complement.
 _CHUNK_OBSERVATIONS = 2048
+#: Entries of the dense chunk matrices filled at once (a batch of chunks), 16 MB.
+_BATCH_ENTRIES = 1 << 21
 #: Depth below which a point counts as behind (or on the principal plane of) its camera.
 _MIN_DEPTH = 1e-12
 #: Eigenvalue of a residual cofactor matrix below which that direction is not tested (too little redundancy).
@@ -83,8 +86,10 @@ class Chunk:
     Attributes
     ----------
     rows : (r,) camera-side indices touched by the chunk
-    flat : (m * 3 * n_obs,) positions in the dense (r, 3 * n_points) matrix of the chunk of the
-        entries of ``B[:, :, start:stop]`` (C order)
+    flat : (m, 3, n_obs) positions of the entries of ``B[:, :, start:stop]`` in the buffer of
+        its :class:`Batch`, where the chunk's dense (r, 3 * n_points) matrix starts at ``offset``
+        (a view of ``Batch.flat``)
+    offset : see ``flat``
     n_points : points in the chunk
     points : (n_points,) their indices, in the order of the matrix columns
     """
@@ -93,8 +98,33 @@ class Chunk:
     stop: int
     rows: np.ndarray
     flat: np.ndarray
+    offset: int
     n_points: int
     points: np.ndarray
+
+    @property
+    def size(self) -> int:
+        """Entries of the chunk's dense matrix."""
+        return len(self.rows) * 3 * self.n_points
+
+
+@dataclass
+class Batch:
+    """Consecutive chunks whose dense matrices are filled by one scatter into one buffer.
+
+    Attributes
+    ----------
+    start, stop : their observations are ``[start, stop)`` of ``Layout.chunk_perm``
+    chunks : their indices in ``Layout.chunks``
+    flat : (m * 3 * (stop - start),) positions in the buffer of the entries of ``B[:, :, start:stop]`` (C order)
+    size : entries of the buffer (at most about :data:`_BATCH_ENTRIES`, or one chunk)
+    """
+
+    start: int
+    stop: int
+    chunks: range
+    flat: np.ndarray
+    size: int
 
 
 @dataclass
@@ -115,6 +145,7 @@ class Layout:
     point_mask : (P, 3) 1.0 for the point coordinates solved for, 0.0 for fixed ones
     chunk_perm : (N_free,) observations of the points with a free coordinate, chunk by chunk
     chunks : the chunks of those points
+    batches : the chunks in batches, in order
     m : columns of an observation's camera Jacobian (6 + most refined intrinsics of a camera)
     """
 
@@ -133,6 +164,7 @@ class Layout:
     point_mask: np.ndarray
     chunk_perm: np.ndarray
     chunks: list[Chunk]
+    batches: list[Batch]
     m: int
 
     @property
@@ -223,35 +255,50 @@ def build_layout(
     obs_rank = rank[pt]
     chunk_perm = np.argsort(obs_rank, kind="stable")
     chunk_perm = chunk_perm[: int(np.searchsorted(obs_rank[chunk_perm], int(free_point.sum())))]
-    chunks = _build_chunks(obs_rank[chunk_perm], obs_cols[chunk_perm], rank_order)
+    chunks, batches = _build_chunks(obs_rank[chunk_perm], obs_cols[chunk_perm], rank_order, m)
     return Layout(
         n_images, n_points, obs_ids, img, pt, np.ascontiguousarray(pixels.T), whiten, image_starts, group_obs,
         [np.asarray(f, dtype=np.int64) for f in free_intrinsics], image_cols, cam_free,
-        point_mask.astype(np.float64), chunk_perm, chunks, m,
+        point_mask.astype(np.float64), chunk_perm, chunks, batches, m,
     )
 
 
-def _build_chunks(point_rank: np.ndarray, obs_cols: np.ndarray, rank_order: np.ndarray) -> list[Chunk]:
-    """Chunks of consecutive point ranks with about :data:`_CHUNK_OBSERVATIONS` observations.
+def _build_chunks(point_rank: np.ndarray, obs_cols: np.ndarray, rank_order: np.ndarray,
+                  m: int) -> tuple[list[Chunk], list[Batch]]:
+    """Chunks of consecutive point ranks with about :data:`_CHUNK_OBSERVATIONS` observations, in batches.
 
     ``point_rank`` : (N_free,) sorted ranks of the points of the observations in chunk order;
     ``obs_cols`` : (N_free, m) their camera-side columns; ``rank_order`` : point of each rank.
     """
-    chunks = []
+    pieces = []  # (start, stop, rows, local (m, n_obs), ranks, n_points)
     start = 0
     n = len(point_rank)
     while start < n:
         stop = min(start + _CHUNK_OBSERVATIONS, n)
         stop = int(np.searchsorted(point_rank, point_rank[stop - 1], side="right"))  # end at a point boundary
         ranks = point_rank[start:stop] - point_rank[start]
-        n_pts = int(ranks[-1]) + 1
         rows, inverse = np.unique(obs_cols[start:stop], return_inverse=True)
-        local = inverse.reshape(obs_cols[start:stop].shape).T  # (m, n_obs)
-        flat = (local[:, None, :] * (3 * n_pts) + 3 * ranks[None, None, :] + np.arange(3)[None, :, None]).reshape(-1)
-        points = rank_order[point_rank[start] : point_rank[start] + n_pts]
-        chunks.append(Chunk(start, stop, rows, flat, n_pts, points))
+        pieces.append((start, stop, rows, inverse.reshape(obs_cols[start:stop].shape).T, ranks, int(ranks[-1]) + 1))
         start = stop
-    return chunks
+    chunks: list[Chunk] = []
+    batches: list[Batch] = []
+    k = 0
+    while k < len(pieces):
+        first, size = k, 0
+        while k < len(pieces) and (k == first or size + len(pieces[k][2]) * 3 * pieces[k][5] <= _BATCH_ENTRIES):
+            size += len(pieces[k][2]) * 3 * pieces[k][5]
+            k += 1
+        b_start, b_stop = pieces[first][0], pieces[k - 1][1]
+        flat = np.empty((m, 3, b_stop - b_start), dtype=np.int64)
+        offset = 0
+        for c_start, c_stop, rows, local, ranks, n_pts in pieces[first:k]:
+            view = flat[:, :, c_start - b_start : c_stop - b_start]
+            view[...] = offset + local[:, None, :] * (3 * n_pts) + 3 * ranks[None, None, :] + np.arange(3)[None, :, None]
+            points = rank_order[point_rank[c_start] : point_rank[c_start] + n_pts]
+            chunks.append(Chunk(c_start, c_stop, rows, view, offset, n_pts, points))
+            offset += len(rows) * 3 * n_pts
+        batches.append(Batch(b_start, b_stop, range(first, k), flat.reshape(-1), size))
+    return chunks, batches
 
 
 # ---------------------------------------------------------------------- evaluation
@@ -259,7 +306,7 @@ def _build_chunks(point_rank: np.ndarray, obs_cols: np.ndarray, rank_order: np.n
 
 def _camera_points(layout: Layout, state: State) -> tuple[np.ndarray, np.ndarray]:
     """``a = R X`` and ``x_cam = a + t`` of every observation, (3, N) each."""
-    X = state.X.T[:, layout.pt]
+    X = np.take(np.ascontiguousarray(state.X.T), layout.pt, axis=1)
     a = np.empty_like(X)
     xc = np.empty_like(X)
     for v, s in layout.image_slices():
@@ -294,8 +341,8 @@ def residuals(layout: Layout, state: State, loss: str, scale: float) -> tuple[fl
     """
     _, xc = _camera_points(layout, state)
     z = xc[2]
-    with np.errstate(invalid="ignore"):
-        in_front = np.all(z > _MIN_DEPTH * np.abs(xc).max(axis=0))
+    with np.errstate(invalid="ignore"):  # z > _MIN_DEPTH * max(|x|, |y|, |z|), NaN not in front
+        in_front = np.all(z > _MIN_DEPTH * np.maximum(np.abs(xc[0]), np.abs(xc[1])))
     if not in_front:
         return np.inf, np.full(len(z), np.inf), np.full((2, len(z)), np.nan)
     xn = xc[:2] / z
@@ -386,7 +433,7 @@ def linearize(layout: Layout, state: State, loss: str, scale: float) -> Lineariz
         Jp[0, :, s] = Rt @ D[0, :, s]
         Jp[1, :, s] = Rt @ D[1, :, s]
     if not np.all(layout.point_mask):
-        Jp *= layout.point_mask.T[:, layout.pt]
+        Jp *= np.take(layout.point_mask.T, layout.pt, axis=1)
     return Linearization(0.5 * float(np.sum(rho)), r, Jc, Jp)
 
 
@@ -410,7 +457,7 @@ def redundancy_residuals(layout: Layout, state: State, kept: np.ndarray) -> tupl
     V = np.stack([np.bincount(layout.pt, w * (Jp[0, i] * Jp[0, j] + Jp[1, i] * Jp[1, j]), minlength=layout.n_points) for i, j in _SYM])
     M = _point_factors(V, layout.point_mask.T * determined, 0.0)
     M[:, ~np.isfinite(M).all(axis=0)] = 0.0  # a degenerate point (e.g. run off to infinity): no leverage
-    K = lower_times(M[:, layout.pt], np.transpose(Jp, (1, 0, 2)))  # (3, 2, N): L^-1 Jp^T, H = K^T K
+    K = lower_times(np.take(M, layout.pt, axis=1), np.transpose(Jp, (1, 0, 2)))  # (3, 2, N): L^-1 Jp^T, H = K^T K
     sign = np.where(kept, 1.0, -1.0)
     h00 = sign * np.sum(K[:, 0] * K[:, 0], axis=0)
     h01 = sign * np.sum(K[:, 0] * K[:, 1], axis=0)
@@ -453,6 +500,8 @@ class Normal:
     g_p : (3, P) point gradients
     Jc_perm : (2, m, N_free) ``Jc`` of the observations in chunk order (``chunk_perm``)
     Jp_perm : (2, 3, N_free) ``Jp`` in chunk order
+    U_dense : (n_cam, n_cam) ``U`` as a dense matrix, made by the first dense
+        :func:`reduced_system` of these equations and kept for the next (it does not depend on the damping)
     """
 
     lin: Linearization
@@ -463,6 +512,7 @@ class Normal:
     g_p: np.ndarray
     Jc_perm: np.ndarray
     Jp_perm: np.ndarray
+    U_dense: np.ndarray | None = None
 
 
 def _camera_times(layout: Layout, Jc: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -491,7 +541,8 @@ def normal_equations(layout: Layout, lin: Linearization) -> Normal:
     V = np.stack([np.bincount(pt, Jp[0, i] * Jp[0, j] + Jp[1, i] * Jp[1, j], minlength=P) for i, j in _SYM])
     g_p = np.stack([np.bincount(pt, Jp[0, j] * r[0] + Jp[1, j] * r[1], minlength=P) for j in range(3)])
     perm = layout.chunk_perm
-    return Normal(lin, U_blocks, U_diag, _camera_times(layout, Jc, r), V, g_p, Jc[:, :, perm], Jp[:, :, perm])
+    return Normal(lin, U_blocks, U_diag, _camera_times(layout, Jc, r), V, g_p,
+                  np.take(Jc, perm, axis=2), np.take(Jp, perm, axis=2))
 
 
 def gradient_max(layout: Layout, normal: Normal) -> float:
@@ -542,19 +593,40 @@ def lower_t_times(M: np.ndarray, x: np.ndarray) -> np.ndarray:
 
 def chunk_factors(layout: Layout, normal: Normal, M: np.ndarray) -> np.ndarray:
     """``K_o = Jp_o M_p^T`` of the observations in chunk order, ``(2, 3, N_free)``: ``B_o = W_o M_p^T = Jc_o^T K_o``."""
-    Mo = M[:, layout.pt[layout.chunk_perm]]
+    Mo = np.take(M, layout.pt[layout.chunk_perm], axis=1)
     Jp = normal.Jp_perm
     return np.stack(
         [Jp[:, 0] * Mo[0], Jp[:, 0] * Mo[1] + Jp[:, 1] * Mo[2], Jp[:, 0] * Mo[3] + Jp[:, 1] * Mo[4] + Jp[:, 2] * Mo[5]], axis=1
     )
 
 
+def _chunk_values(Jc: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """``B_o = Jc_o^T K_o`` of observations ``Jc : (2, m, n)``, ``K : (2, 3, n)``, as (m, 3, n)."""
+    out = np.empty((Jc.shape[1], 3, Jc.shape[2]))
+    tmp = np.empty(Jc.shape[1:])
+    for j in range(3):
+        np.multiply(Jc[0], K[0, j], out=out[:, j])
+        np.multiply(Jc[1], K[1, j], out=tmp)
+        out[:, j] += tmp
+    return out
+
+
 def chunk_matrix(chunk: Chunk, Jc_perm: np.ndarray, K: np.ndarray) -> np.ndarray:
     """The dense (r, 3 * n_points) matrix of the blocks ``Jc_o^T K_o`` of a chunk's observations."""
     s = slice(chunk.start, chunk.stop)
-    values = np.einsum("kin,kjn->ijn", Jc_perm[:, :, s], K[:, :, s]).reshape(-1)
-    size = len(chunk.rows) * 3 * chunk.n_points
-    return np.bincount(chunk.flat, weights=values, minlength=size).reshape(len(chunk.rows), -1)
+    values = _chunk_values(Jc_perm[:, :, s], K[:, :, s]).reshape(-1)
+    return np.bincount((chunk.flat - chunk.offset).reshape(-1), weights=values, minlength=chunk.size).reshape(len(chunk.rows), -1)
+
+
+def chunk_matrices(layout: Layout, Jc_perm: np.ndarray, K: np.ndarray):
+    """``(chunk, matrix)`` of every chunk, as :func:`chunk_matrix`, filled batch by batch."""
+    for batch in layout.batches:
+        s = slice(batch.start, batch.stop)
+        values = _chunk_values(Jc_perm[:, :, s], K[:, :, s]).reshape(-1)
+        buffer = np.bincount(batch.flat, weights=values, minlength=batch.size)
+        for k in batch.chunks:
+            chunk = layout.chunks[k]
+            yield chunk, buffer[chunk.offset : chunk.offset + chunk.size].reshape(len(chunk.rows), -1)
 
 
 @dataclass
@@ -584,19 +656,21 @@ def reduced_system(layout: Layout, normal: Normal, lam: float, sparse: bool) -> 
     damping_c = lam * np.clip(normal.U_diag, MIN_DIAGONAL, MAX_DIAGONAL)
     damping_p = lam * np.clip(normal.V[[0, 3, 5]], MIN_DIAGONAL, MAX_DIAGONAL) * layout.point_mask.T
     # b = -g_c + sum_o W_o V_p^-1 g_p = -g_c + sum_o Jc_o^T (Jp_o V_p^-1 g_p)
-    y = lower_t_times(M, lower_times(M, normal.g_p))[:, layout.pt]
+    y = np.take(lower_t_times(M, lower_times(M, normal.g_p)), layout.pt, axis=1)
     Jp = normal.lin.Jp
     w = Jp[:, 0] * y[0] + Jp[:, 1] * y[1] + Jp[:, 2] * y[2]
     b = _camera_times(layout, normal.lin.Jc, w) - normal.g_c
     K = chunk_factors(layout, normal, M)
     n_cam = layout.n_cam
     if not sparse:
-        S = np.zeros((n_cam, n_cam))
-        for cols, block in zip(layout.image_cols, normal.U_blocks):
-            S[np.ix_(cols, cols)] += block
+        if normal.U_dense is None:
+            U = np.zeros((n_cam, n_cam))
+            for cols, block in zip(layout.image_cols, normal.U_blocks):
+                U[np.ix_(cols, cols)] += block
+            normal.U_dense = U
+        S = normal.U_dense.copy()
         S[np.diag_indices(n_cam)] += damping_c
-        for chunk in layout.chunks:
-            Bc = chunk_matrix(chunk, normal.Jc_perm, K)
+        for chunk, Bc in chunk_matrices(layout, normal.Jc_perm, K):
             S[np.ix_(chunk.rows, chunk.rows)] -= Bc @ Bc.T
         return Reduced(S, b, M, damping_c, damping_p)
     rows, cols, vals = [], [], []
@@ -607,8 +681,7 @@ def reduced_system(layout: Layout, normal: Normal, lam: float, sparse: bool) -> 
     rows.append(np.arange(n_cam))
     cols.append(np.arange(n_cam))
     vals.append(damping_c)
-    for chunk in layout.chunks:
-        Bc = chunk_matrix(chunk, normal.Jc_perm, K)
+    for chunk, Bc in chunk_matrices(layout, normal.Jc_perm, K):
         r = len(chunk.rows)
         rows.append(np.repeat(chunk.rows, r))
         cols.append(np.tile(chunk.rows, r))

@@ -22,9 +22,11 @@ the standard deviation of unit weight of the kept observations, see :func:`_clas
 above the threshold are removed, those below kept (an observation removed while the state was
 still pulled by outliers comes back), and the next round starts from the current state, until
 the kept set repeats or ``max_rounds`` is reached; then, with a robust loss and
-``final_least_squares``, a last round of plain least squares on the kept observations. A point
-left with fewer than 2 kept observations, or an image with fewer than 3, is held fixed, its
-observations are not used, and it is reported as not valid.
+``final_least_squares``, a last round of plain least squares on the kept observations. The
+robust rounds may stop at a looser ``robust_function_tolerance`` (they only decide the
+outliers; a robust loss converges linearly). A point left with fewer than 2 kept
+observations, or an image with fewer than 3, is held fixed, its observations are not used,
+and it is reported as not valid.
 
 Precision: ``sigma0 = sqrt(sum |A r|^2 / redundancy)`` over the kept observations, with
 ``redundancy = 2 * observations - unknowns`` (unknowns after fixing the gauge), and on request
@@ -120,6 +122,12 @@ class BundleOptions:
         plain least squares (trivial loss) on the kept observations, as in photogrammetric
         practice: the robust loss finds the outliers, least squares gives the optimal
         estimate, sigma0 and the covariances of the cleaned problem
+    robust_function_tolerance : the function tolerance of the robust rounds when that last
+        round of least squares follows them (None: ``function_tolerance``). Those rounds only
+        decide which observations are kept and give the start of the next round; the
+        estimate is the last round's, which keeps ``function_tolerance``. A robust loss
+        converges only linearly (the reweighting ignores its curvature), so a looser
+        tolerance here saves most of the iterations.
     linear_solver : ``"auto"`` (dense up to ``dense_max_parameters`` free camera-side
         parameters, sparse LU above), ``"dense"``, ``"sparse"`` or ``"cg"``
     dense_max_parameters : see ``linear_solver``
@@ -150,6 +158,7 @@ class BundleOptions:
     outlier_threshold: float | None = None
     max_rounds: int = 5
     final_least_squares: bool = True
+    robust_function_tolerance: float | None = None
     linear_solver: str = "auto"
     dense_max_parameters: int = 4000
     cg_rtol: float = 1e-10
@@ -170,7 +179,10 @@ class BundleOptions:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
                 raise ValueError(f"{name}: must be an integer >= 1, got {value!r}")
-        for name in ("function_tolerance", "gradient_tolerance", "parameter_tolerance"):
+        tolerances = ["function_tolerance", "gradient_tolerance", "parameter_tolerance"]
+        if self.robust_function_tolerance is not None:
+            tolerances.append("robust_function_tolerance")
+        for name in tolerances:
             value = float(getattr(self, name))
             if not (np.isfinite(value) and value >= 0):
                 raise ValueError(f"{name}: must be a finite number >= 0, got {getattr(self, name)!r}")
@@ -464,13 +476,17 @@ def _bundle_adjust(problem: BundleProblem, options: BundleOptions) -> BundleResu
     iterations, history = 0, []
     initial_cost = None
     success = True
+    last_least_squares = options.outlier_threshold is not None and options.loss != "trivial" and options.final_least_squares
+    round_options = options
+    if last_least_squares and options.robust_function_tolerance is not None:
+        round_options = replace(options, function_tolerance=options.robust_function_tolerance)
     for round_index in range(1, options.max_rounds + 1):
         point_valid, image_valid = _strong(problem, active)
         round_pose_fixed = pose_fixed | ~image_valid[:, None]
         round_point_mask = point_mask * point_valid[:, None]
         used = active & point_valid[problem.point_index] & image_valid[problem.image_index]
         layout = _layout(problem, whiten, used, free_intrinsics, round_pose_fixed, round_point_mask)
-        run = _levenberg_marquardt(layout, state, options)
+        run = _levenberg_marquardt(layout, state, round_options)
         state = run.state
         iterations += run.iterations
         history.append(run.final_cost)
@@ -486,7 +502,7 @@ def _bundle_adjust(problem: BundleProblem, options: BundleOptions) -> BundleResu
         tried.append(kept)
         active = kept
     rounds = round_index
-    if options.outlier_threshold is not None and options.loss != "trivial" and options.final_least_squares:
+    if last_least_squares:
         options = replace(options, loss="trivial")
         run = _levenberg_marquardt(layout, state, options)
         state = run.state
@@ -515,7 +531,10 @@ def _classify(problem: BundleProblem, everything: Layout, state: State, active: 
     ``sigma_r^2 = median(q_o / m_dof)`` (``m_dof`` the median of a chi-square with the
     observation's degrees of freedom), then ``sum q_o / sum dof_o``. Every observation is
     judged again in each round: one removed while the state was still pulled by outliers
-    comes back when it fits. Observations without redundancy are kept.
+    comes back when it fits. Observations without redundancy are kept. A kept observation
+    with ``q_o`` below its squared whitened residual (impossible at a solution, where the
+    residual lies in the range of its cofactor matrix: a point not converged, or running off
+    to infinity, whose linearization "explains" any residual) is judged by that residual.
     """
     kept = active[everything.obs_ids]
     q, dof = redundancy_residuals(everything, state, kept)
@@ -527,8 +546,14 @@ def _classify(problem: BundleProblem, everything: Layout, state: State, active: 
     else:
         sigma2 = float(np.sum(q[counted]) / np.sum(dof[counted]))
     sigma2 = max(sigma2, _MIN_SIGMA0**2)
+    # at a solution the residual of a kept observation lies in the range of its cofactor
+    # matrix, so q >= |A r|^2; less means the linearization does not hold there (a point not
+    # yet converged, or running off to infinity, whose tiny Jacobian "explains" any
+    # residual): such an observation is judged by its whitened residual itself
+    _, e2, _ = residuals(everything, state, "trivial", 1.0)
+    tested = np.where(kept & (dof > 0), np.maximum(q, e2), q)
     out = np.empty(problem.n_observations, dtype=bool)
-    out[everything.obs_ids] = q <= options.outlier_threshold**2 * sigma2
+    out[everything.obs_ids] = tested <= options.outlier_threshold**2 * sigma2
     return out
 
 

@@ -263,6 +263,9 @@ class AdjustOptions:
         standard deviations are removed between rounds (:func:`sfm.bundle.bundle_adjust`)
     max_rounds : rounds of outlier removal at most
     max_iterations : linear solves per round at most
+    robust_function_tolerance : function tolerance of the robust rounds, which only decide the
+        outliers; the last round of least squares, which gives the estimate, keeps the
+        solver's (:class:`sfm.bundle.BundleOptions`); None: the solver's for all rounds
     compute_covariance : compute the covariances of poses and points
     """
 
@@ -271,6 +274,7 @@ class AdjustOptions:
     outlier_threshold: float = 4.0
     max_rounds: int = 4
     max_iterations: int = 50
+    robust_function_tolerance: float | None = None
     compute_covariance: bool = False
 
     def __post_init__(self) -> None:
@@ -280,6 +284,8 @@ class AdjustOptions:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
                 raise ValueError(f"{name}: must be an integer >= 1, got {value!r}")
+        if self.robust_function_tolerance is not None:
+            positive("robust_function_tolerance", self.robust_function_tolerance)
 
 
 @dataclass(frozen=True, eq=False)
@@ -329,6 +335,7 @@ def adjust_block(block: Block, options: AdjustOptions | None = None) -> AdjustRe
         block, _ = normalize_gauge(block)
         ba = BundleOptions(loss=options.loss, loss_scale=options.loss_scale, outlier_threshold=options.outlier_threshold,
                            max_rounds=options.max_rounds, max_iterations=options.max_iterations, gauge="two_cams",
+                           robust_function_tolerance=options.robust_function_tolerance,
                            compute_covariance=options.compute_covariance)
         result = bundle_adjust(block_problem(block), ba)
     except ValueError as exc:

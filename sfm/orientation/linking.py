@@ -26,9 +26,10 @@ One link, :func:`link_two` (block ``B`` into block ``A``'s datum):
 3. **Merge.** ``B``'s poses and points are transformed; common points keep ``A``'s
    coordinates and gain ``B``'s observations, ``B``'s other points are added, inconsistent
    common points of ``B`` are dropped; common cameras keep ``A``'s poses.
-4. **Bundle adjustment** of the merged block (:func:`sfm.orientation.block.adjust_block`);
-   it fails the link when it fails or when its sigma_0 exceeds ``max_sigma0_ratio`` times
-   the larger sigma_0 of the two blocks.
+4. **Bundle adjustment** of the merged block (:func:`sfm.orientation.block.adjust_block`;
+   robust rounds to :data:`LINK_ROBUST_TOLERANCE`, then least squares); it fails the link
+   when it fails or when its sigma_0 exceeds ``max_sigma0_ratio`` times the larger sigma_0
+   of the two blocks.
 
 A failed link is reported with its reason, and the two blocks stay separate: their boundary
 is never tried again, and the sequence continues as separate blocks.
@@ -54,6 +55,12 @@ _MAD_SCALE = 1.4826
 _REFINE_ROUNDS = 2
 #: Common images two blocks need at least.
 MIN_COMMON_IMAGES = 2
+#: Function tolerance of the robust rounds of the bundle adjustment after a link. A robust
+#: loss converges only linearly: at the solver's 1e-8 each of the four robust rounds ran into
+#: its limit of 50 solves on real sets (about 205 solves per link), polishing states that only
+#: serve to classify the observations; at 1e-4 a link takes 40 to 85 solves and the final
+#: models are the same within their precision.
+LINK_ROBUST_TOLERANCE = 1e-4
 
 
 @dataclass(frozen=True)
@@ -73,7 +80,10 @@ class LinkOptions:
     point_error_sigmas : ... and at most this many robust standard deviations of the misfits
     max_sigma0_ratio : the merged block's sigma_0 may exceed the larger of the two blocks'
         by at most this factor
-    adjust : the bundle adjustment after each link
+    adjust : the bundle adjustment after each link; by default its robust rounds, which only
+        decide the outliers, stop at a relative cost decrease of :data:`LINK_ROBUST_TOLERANCE`
+        (the last round of least squares keeps the solver's tolerance); an ``AdjustOptions``
+        given here keeps its own ``robust_function_tolerance``
     blas_threads : BLAS threads during :func:`link_blocks` (None: leave as they are)
     """
 
@@ -84,7 +94,7 @@ class LinkOptions:
     max_point_error: float = 0.1
     point_error_sigmas: float = 4.0
     max_sigma0_ratio: float = 2.0
-    adjust: AdjustOptions = field(default_factory=AdjustOptions)
+    adjust: AdjustOptions = field(default_factory=lambda: AdjustOptions(robust_function_tolerance=LINK_ROBUST_TOLERANCE))
     blas_threads: int | None = 1
 
     def __post_init__(self) -> None:
