@@ -104,7 +104,8 @@ class LsmOptions:
         level-0 candidates of fountain 0000 | 0001 (31 x 31 pixels, with the coarse phase's 1.2):
         15 % less work (iterations weighted by their template pixels), 1574 successes instead of
         1576, and the distance to the converged minimum 0.03 of a match's standard deviation
-        instead of 0.07 (median).
+        instead of 0.07 (median). On the small Middlebury images it gave fewer matches, so it is
+        off by default and on for the level 0 of large images (``PairOptions.lsm_level0_large``).
     max_coarse_relaxation : the same for the coarse phase (far from the minimum large factors make
         some candidates diverge)
     """
@@ -121,8 +122,8 @@ class LsmOptions:
     block_size: int = 200
     coarse_step: int = 2
     coarse_tolerance: float = 0.05
-    max_relaxation: float = 1.5
-    max_coarse_relaxation: float = 1.2
+    max_relaxation: float = 1.0
+    max_coarse_relaxation: float = 1.0
 
     def __post_init__(self) -> None:
         if not isinstance(self.patch_size, (int, np.integer)) or self.patch_size < 5 or self.patch_size % 2 == 0:

@@ -55,20 +55,21 @@ correlation patches of each level are cached in it on first use).
    ``min_matches`` inliers or no orientation ends the descent; the previous level is then the last
    matched level.
 3. **Level 0.** By default level 0 itself is matched as in 2. (its Förstner points are there
-   anyway), with a larger LSM template than on the coarser levels (``lsm_level0``: 31 x 31 pixels;
-   the precision of a match grows with its template, and the full-resolution corners are small:
-   on the 26 Strecha pairs 31 x 31 gives epipolar residuals up to 19 % (median 8 %) smaller than
-   25 x 25 and 3 % more matches, at about 25 % more level-0 LSM time).
+   anyway), with a larger LSM template than on the coarser levels (``lsm_level0``: 25 x 25 pixels,
+   ``lsm_level0_large``: 31 x 31 pixels for images over 1 Mpixel; the precision of a match grows
+   with its template, and the full-resolution corners are small: on the 26 Strecha pairs 31 x 31
+   gives epipolar residuals up to 19 % (median 8 %) smaller than 25 x 25 and 3 % more matches, at
+   about 25 % more level-0 LSM time; on smaller images it does worse).
    With ``finest_level > 0`` the inlier matches of the last matched level are instead carried to
    the next finer level and tracked down by LSM on every level
    (:func:`matching.tracking.track_to_level0`, the template centred on the carried point of
    image 1), with ``lsm_level0`` on level 0. Either way the final orientation is estimated on the
    level-0 matches with the original cameras, and its inliers are the matches returned.
 
-   LSM's iterations dominate the run time; the defaults stop at a step of 0.01 px on the coarser
-   levels and 0.02 px on level 0 (the accuracy of good matches is 0.03 to 0.05 px; the remaining
-   iteration error at 0.02 px is 0.07 of a match's standard deviation, median) after at most 15
-   (coarser levels) or 20 (level 0) iterations. Matches that need more are not worth them: on the Middlebury rings those
+   LSM's iterations dominate the run time; the defaults stop at a step of 0.01 px (0.02 px with
+   over-relaxed steps on the level 0 of large images; the accuracy of good matches is 0.03 to
+   0.05 px, the remaining iteration error there 0.03 of a match's standard deviation, median)
+   after at most 15 (coarser levels) or 20 (level 0) iterations. Matches that need more are not worth them: on the Middlebury rings those
    converging after 20 to 60 iterations lie 0.2 to 0.8 px from the reference epipolar lines, those
    converging within 20 about 0.07 to 0.2 px.
 
@@ -303,6 +304,12 @@ class PairOptions:
     lsm_level0 : least-squares matching on level 0, by matching or tracking (a larger template than
         on the coarser levels: the finest level's corners are small, and their precision grows
         with the template)
+    lsm_level0_large : the same for images of more than ``large_image_pixels`` pixels (Mayer's
+        limit for a finer orientation): a larger template still, a step tolerance of 0.02 px and
+        over-relaxed steps (:class:`matching.lsm.LsmOptions`; 15 % less work). On the Strecha images
+        (6 Mpixel) 31 x 31 gives up to 19 % (median 8 %) smaller epipolar residuals than 25 x 25;
+        on KITTI (0.45 Mpixel) 9 % larger ones and on the Middlebury dino two more failed pairs.
+    large_image_pixels : see ``lsm_level0_large``
     two_view : robust relative orientation on every level (``max_error_px`` in pixels of that level)
     """
 
@@ -333,7 +340,11 @@ class PairOptions:
     unique_px: float = 1.0
     lsm: LsmOptions = field(default_factory=lambda: LsmOptions(tolerance=0.01, max_iterations=15))
     lsm_level0: LsmOptions = field(
-        default_factory=lambda: LsmOptions(patch_size=31, tolerance=0.02, max_iterations=20))
+        default_factory=lambda: LsmOptions(patch_size=25, tolerance=0.01, max_iterations=20))
+    lsm_level0_large: LsmOptions = field(
+        default_factory=lambda: LsmOptions(patch_size=31, tolerance=0.02, max_iterations=20, max_relaxation=1.5,
+                                           max_coarse_relaxation=1.2))
+    large_image_pixels: float = 1e6
     two_view: TwoViewOptions = field(default_factory=TwoViewOptions)
 
     def __post_init__(self) -> None:
@@ -370,6 +381,8 @@ class PairOptions:
         in_range("unique_px", self.unique_px, 0.0, np.inf)
         _check_type("lsm", self.lsm, LsmOptions)
         _check_type("lsm_level0", self.lsm_level0, LsmOptions)
+        _check_type("lsm_level0_large", self.lsm_level0_large, LsmOptions)
+        positive("large_image_pixels", self.large_image_pixels)
         _check_type("two_view", self.two_view, TwoViewOptions)
 
 
@@ -467,8 +480,12 @@ class _LevelMatches:
                              res.sigma[ok], None if src is None else src[ok])
 
 
-def _level_lsm(options: PairOptions, level: int) -> LsmOptions:
-    return options.lsm_level0 if level == 0 else options.lsm
+def _level_lsm(options: PairOptions, level: int, features: ImageFeatures) -> LsmOptions:
+    """The LSM options of ``level`` for templates in the image of ``features``."""
+    if level > 0:
+        return options.lsm
+    h, w = features.shape
+    return options.lsm_level0_large if h * w > options.large_image_pixels else options.lsm_level0
 
 
 def _lsm_check(f1: ImageFeatures, f2: ImageFeatures, level: int, i1: np.ndarray, i2: np.ndarray, A0: np.ndarray,
@@ -626,7 +643,7 @@ def _search_level(f1: ImageFeatures, f2: ImageFeatures, level: int, candidates: 
     info["correlated"] = int(len(sel))
     i1 = candidates[sel]
     res = least_squares_match(f1.pyramid[level], f2.pyramid[level], p1.xy[i1], found.xy2[sel], A[i1],
-                              _level_lsm(options, level))
+                              _level_lsm(options, level, f1))
     matches = _LevelMatches.from_lsm(level, i1, np.full(len(i1), -1, np.intp), p1.xy[i1], res)
     info["lsm_ok"] = len(matches)
     return matches, info
@@ -638,7 +655,7 @@ def _carry(f1: ImageFeatures, f2: ImageFeatures, prev: _LevelMatches, level: int
     template centred on the carried image-1 point; they keep their points and levels)."""
     x1 = level_to_level(prev.x1, prev.level, level)
     res = least_squares_match(f1.pyramid[level], f2.pyramid[level], x1, level_to_level(prev.x2, prev.level, level),
-                              prev.A, _level_lsm(options, level))
+                              prev.A, _level_lsm(options, level, f1))
     return _LevelMatches.from_lsm(level, prev.i1, prev.i2, x1, res, prev.src)
 
 
@@ -696,7 +713,7 @@ def _guided_level(f1: ImageFeatures, f2: ImageFeatures, level: int, prev: _Level
     info["seconds_correlation"] = round(time.perf_counter() - t0, 4)
     t0 = time.perf_counter()
     A_prior = coarse_A[nearest]  # (N, 2, 2) the affine part of each point's nearest coarser match
-    matches = _lsm_check(f1, f2, level, m.i1, m.i2, A_prior[m.i1], _level_lsm(options, level))
+    matches = _lsm_check(f1, f2, level, m.i1, m.i2, A_prior[m.i1], _level_lsm(options, level, f1))
     info["lsm_ok"] = len(matches)
     info["seconds_lsm"] = round(time.perf_counter() - t0, 4)
     search_below = options.search_below_finest if level == options.finest_level else options.search_below
@@ -744,7 +761,7 @@ def _start_matches(f1: ImageFeatures, f2: ImageFeatures, level: int,
     info["seconds_correlation"] = round(time.perf_counter() - t0, 4)
     t0 = time.perf_counter()
     A0 = _start_affine(f1, f2, level, m, options)
-    lsm = options.start_lsm if options.rematch_start else _level_lsm(options, level)
+    lsm = options.start_lsm if options.rematch_start else _level_lsm(options, level, f1)
     matches = _unique(_lsm_check(f1, f2, level, m.i1, m.i2, A0, lsm), options.unique_px)
     info["lsm_ok"] = len(matches)
     info["seconds_lsm"] = round(time.perf_counter() - t0, 4)
@@ -982,7 +999,8 @@ def _finish(f1: ImageFeatures, f2: ImageFeatures, last_all: _LevelMatches, last_
     else:
         last = last_all.subset(last_result.inlier_mask)
         x1, x2, A, alive, failed = _track(f1, f2, last, options)
-        res = least_squares_match(f1.pyramid[0], f2.pyramid[0], x1[alive], x2[alive], A[alive], options.lsm_level0)
+        res = least_squares_match(f1.pyramid[0], f2.pyramid[0], x1[alive], x2[alive], A[alive],
+                                 _level_lsm(options, 0, f1))
         failed["0"] = int(np.sum(~res.success))
         keep = alive.copy()
         keep[alive] = res.success

@@ -281,8 +281,8 @@ def test_ccc_and_accuracy_filters_reject_wrong_matches(affine_pair):
     truth = x1 @ AFFINE.T + t
     angle = rng.uniform(0, 2 * np.pi, len(x1))
     wrong = truth + rng.uniform(8, 20, len(x1))[:, None] * np.stack([np.cos(angle), np.sin(angle)], -1)
-    # plain Gauss-Newton: more of the wrong starts converge to a poor fit (over-relaxed steps make
-    # more of them diverge), which is what exercises the filters
+    # plain Gauss-Newton (the default): more of the wrong starts converge to a poor fit
+    # (over-relaxed steps make more of them diverge), which is what exercises the filters
     plain = {"max_relaxation": 1.0, "max_coarse_relaxation": 1.0}
     opt = LsmOptions(max_shift=4.0, **plain)
     res = least_squares_match(a, b, x1, wrong, options=opt)
@@ -295,7 +295,8 @@ def test_ccc_and_accuracy_filters_reject_wrong_matches(affine_pair):
     loose = least_squares_match(a, b, x1, wrong, options=LsmOptions(max_shift=4.0, ccc_min=-1.0, max_sigma=1e6, **plain))
     assert (loose.success == loose.converged).all() and loose.success.sum() == res.converged.sum()
 
-    for options in (opt, LsmOptions(max_shift=4.0)):  # started right, it succeeds (plain or over-relaxed)
+    relaxed = LsmOptions(max_shift=4.0, max_relaxation=1.5, max_coarse_relaxation=1.2)
+    for options in (opt, relaxed):  # started right, it succeeds (plain or over-relaxed)
         right = least_squares_match(a, b, x1, truth + rng.uniform(-1, 1, truth.shape), options=options)
         assert right.success.mean() >= 0.98
 

@@ -66,6 +66,22 @@ def test_plane_matches_follow_the_homography(plane_pair, plane_matches):
     assert (m.ccc >= OPTIONS.lsm_level0.ccc_min).all() and (m.sigma <= OPTIONS.lsm_level0.max_sigma).all()
 
 
+def test_level0_template_grows_on_large_images(plane_pair):
+    f1, _, _ = plane_pair
+    h, w = f1.shape
+    base = PairOptions()
+    assert base.lsm_level0.patch_size < base.lsm_level0_large.patch_size
+    assert pairs_module._level_lsm(base, 0, f1) is base.lsm_level0  # SIZE x SIZE is below 1 Mpixel
+    large = PairOptions(large_image_pixels=h * w - 1)
+    assert pairs_module._level_lsm(large, 0, f1) is large.lsm_level0_large
+    assert pairs_module._level_lsm(large, 1, f1) is large.lsm
+    m = match_pair(f1, plane_pair[1], CAMERA, CAMERA, dataclasses.replace(OPTIONS, large_image_pixels=h * w - 1),
+                   np.random.default_rng(0))
+    assert len(m) > 100 and (m.sigma <= base.lsm_level0_large.max_sigma).all()
+    with pytest.raises(ValueError, match="large_image_pixels"):
+        PairOptions(large_image_pixels=0)
+
+
 def test_plane_report_goes_down_the_pyramid(plane_matches):
     report = plane_matches.report
     levels = [d["level"] for d in report["levels"]]
