@@ -4,7 +4,7 @@ Subcommands
 -----------
 ``sfm two-view MATCHES --camera CAMERAS_TXT [--camera2 CAMERAS_TXT] [--max-error PX] [--seed S]``
     Relative orientation of a calibrated pair from correspondences; prints a JSON report.
-``sfm reconstruct IMAGES_DIR -o OUT_DIR [--camera CAMERAS_TXT] [--workers N] [--seed S]``
+``sfm reconstruct IMAGES_DIR -o OUT_DIR [--camera CAMERAS_TXT] [--workers N] [--seed S] [--order name|overlap|auto]``
     The whole engine (:mod:`sfm.reconstruct`): ``OUT_DIR/sparse/0..``, ``points.ply``,
     ``report.json``, ``reconstruct.log``.
 ``sfm evaluate MODEL_DIR GT_DIR [--per-image]``
@@ -126,7 +126,7 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
     from sfm.reconstruct import ReconstructOptions, reconstruct
 
     try:
-        options = ReconstructOptions(workers=args.workers, seed=args.seed, progress=not args.quiet)
+        options = ReconstructOptions(workers=args.workers, seed=args.seed, order=args.order, progress=not args.quiet)
     except ValueError as exc:
         raise InputError(f"option {exc}") from None
     out = args.out
@@ -187,11 +187,14 @@ def build_parser() -> argparse.ArgumentParser:
     tv.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     tv.set_defaults(func=cmd_two_view)
     rc = sub.add_parser("reconstruct", help="orient an ordered folder of photographs (COLMAP model, PLY, report)")
-    rc.add_argument("images", type=Path, help="folder of images, ordered by file name")
+    rc.add_argument("images", type=Path, help="folder of images (a sequence, in file-name order or not: see --order)")
     rc.add_argument("-o", "--out", type=Path, required=True, help="output folder")
     rc.add_argument("--camera", type=Path, help="COLMAP cameras.txt with the known intrinsics (held fixed)")
     rc.add_argument("--workers", type=int, default=1, help="processes for independent work (default 1)")
     rc.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    rc.add_argument("--order", choices=("name", "overlap", "auto"), default="auto",
+                    help="sequence order: by file name, by the overlap of the images, or auto (default: the "
+                         "overlap order where the names get it clearly wrong, up to 40 images)")
     rc.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     rc.set_defaults(func=cmd_reconstruct)
     ev = sub.add_parser("evaluate", help="camera errors of a COLMAP model against a reference model (JSON line)")

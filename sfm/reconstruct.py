@@ -1,4 +1,4 @@
-"""``sfm reconstruct``: from a folder of ordered photographs to oriented cameras and points.
+"""``sfm reconstruct``: from a folder of photographs to oriented cameras and points.
 
 The stages, each timed and recorded in the report:
 
@@ -7,19 +7,28 @@ The stages, each timed and recorded in the report:
    fixed) or per image from EXIF (shared by images of equal size and focal length, refined).
 2. **Features**: per image its pyramid and the Förstner points of every level
    (:func:`matching.pairs.prepare_image`).
-3. **Pairs** ``(i, i + 1)`` and ``(i, i + 2)``: matched down the pyramid and oriented on every
-   level, tracked to full resolution with LSM (:func:`matching.pairs.match_pair`).
-4. **Orientation** (:func:`sfm.orientation.orient_sequence`): calibrated triplets, hierarchical
+3. **Order** (:mod:`sfm.orientation.ordering`, ``order``): the file-name order (``"name"``),
+   the path through the images that maximizes the overlap of neighbours, scored on a coarse
+   pyramid level for every pair (``"overlap"``), or (``"auto"``, the default) the overlap path
+   where the file names get the order clearly wrong, for at most ``ordering.max_images``
+   images (above that the all-pairs scoring is not done and the name order is kept). An order
+   that closes into a ring is cut at its weakest link. The images are reordered for all that
+   follows; the outputs keep their file names.
+4. **Pairs** ``(i, i + 1)`` and ``(i, i + 2)`` of that order (and, on a ring, the pairs as
+   close across the cut, whose points close the ring in the densification and the final
+   adjustment): matched down the pyramid and oriented on every level, tracked to full
+   resolution with LSM (:func:`matching.pairs.match_pair`).
+5. **Orientation** (:func:`sfm.orientation.orient_sequence`): calibrated triplets, hierarchical
    linking over two common images, a robust bundle adjustment after each link; a link that fails
    leaves separate models.
-5. **Densification** (:func:`sfm.orientation.densify.densify_block`): every model's points
+6. **Densification** (:func:`sfm.orientation.densify.densify_block`): every model's points
    rebuilt from all correspondences of the pairs among its images (tracks over any number of
    pairs and triplets, one physical point per track, triangulated and checked with the poses
    held fixed), so that points seen in two images only are kept too.
-6. **Final bundle adjustment** of every model, robust with outlier removal and a last round of
+7. **Final bundle adjustment** of every model, robust with outlier removal and a last round of
    least squares, intrinsics refined unless they were given, with sigma_0 and the covariances
    of poses and points.
-7. **Outputs** (:mod:`sfm.outputs`): ``sparse/0``, ``sparse/1``, ... (COLMAP binary, largest
+8. **Outputs** (:mod:`sfm.outputs`): ``sparse/0``, ``sparse/1``, ... (COLMAP binary, largest
    model first), ``points.ply`` (the points of all models, coloured), ``report.json`` and
    ``reconstruct.log``; each file appears complete or not at all.
 
@@ -34,7 +43,7 @@ from __future__ import annotations
 import logging
 import time
 from concurrent.futures import Executor, ProcessPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import partial
 from pathlib import Path
 from typing import Callable, Iterable, Sequence
@@ -49,9 +58,10 @@ from sfm.bundle.covariance import center_covariance
 from sfm.geometry.camera import Camera
 from sfm.inputs import InputError, check_camera_fits, initial_camera, list_images, prepare_output_folder, read_known_cameras
 from sfm.io_utils import atomic_path
-from sfm.orientation import Block, SequenceOptions, from_pair_matches, orient_sequence
+from sfm.orientation import Block, SequenceOptions, TripletOptions, from_pair_matches, orient_sequence
 from sfm.orientation.block import block_problem
 from sfm.orientation.densify import DensifyOptions, densify_block
+from sfm.orientation.ordering import OrderOptions, check_mode, choose_order, ring_pairs
 from sfm.outputs import point_colors, write_colmap_model, write_ply, write_report
 from sfm.validation import at_least
 
@@ -67,8 +77,13 @@ class ReconstructOptions:
     workers : processes for the independent work (1: serially)
     seed : base seed of every random choice
     neighbours : each image is matched with the next this many images (Mayer's triplets need 2)
+    order : ``"name"``, ``"overlap"`` or ``"auto"``: the sequence order (:mod:`sfm.orientation.ordering`)
+    ordering : options of the overlap scoring and of the choice of the order
     features, pairs, sequence, densify : options of the stages (:mod:`matching.pairs`,
-        :mod:`sfm.orientation`, :mod:`sfm.orientation.densify`)
+        :mod:`sfm.orientation`, :mod:`sfm.orientation.densify`); the triplets keep their two-view
+        points (``TripletOptions.two_view_points="all"``), which the links between weakly
+        textured triplets need (the Middlebury dino ring: two models of six images instead of
+        four of three to five)
     final_loss, final_loss_scale : robust loss of the final bundle adjustment (scale in units of
         the observations' standard deviations)
     final_outlier_threshold : observations beyond this many robust standard deviations are removed
@@ -79,9 +94,12 @@ class ReconstructOptions:
     workers: int = 1
     seed: int = 0
     neighbours: int = 2
+    order: str = "auto"
+    ordering: OrderOptions = field(default_factory=OrderOptions)
     features: FeatureOptions = field(default_factory=FeatureOptions)
     pairs: PairOptions = field(default_factory=PairOptions)
-    sequence: SequenceOptions = field(default_factory=SequenceOptions)
+    sequence: SequenceOptions = field(
+        default_factory=lambda: SequenceOptions(triplet=TripletOptions(two_view_points="all")))
     densify: DensifyOptions = field(default_factory=DensifyOptions)
     final_loss: str = "cauchy"
     final_loss_scale: float = 2.0
@@ -93,7 +111,8 @@ class ReconstructOptions:
         at_least("workers", self.workers, 1)
         at_least("neighbours", self.neighbours, 1)
         at_least("final_outlier_threshold", self.final_outlier_threshold, 0.0)
-        for name, kind in (("sequence", SequenceOptions), ("densify", DensifyOptions)):
+        check_mode(self.order)
+        for name, kind in (("sequence", SequenceOptions), ("densify", DensifyOptions), ("ordering", OrderOptions)):
             if not isinstance(getattr(self, name), kind):
                 raise ValueError(f"{name}: expected {kind.__name__}, got {type(getattr(self, name)).__name__}")
         BundleOptions(loss=self.final_loss, loss_scale=self.final_loss_scale)
@@ -189,7 +208,15 @@ def final_adjustment(block: Block, refine_intrinsics: bool, options: Reconstruct
     ba = BundleOptions(loss=options.final_loss, loss_scale=options.final_loss_scale,
                        outlier_threshold=options.final_outlier_threshold, refine_focal=refine_intrinsics,
                        refine_distortion=refine_intrinsics, compute_covariance=options.covariances)
-    result = bundle_adjust(problem, ba)
+    covariance_error = None
+    try:
+        result = bundle_adjust(problem, ba)
+    except ValueError as exc:  # the covariances of an ill-conditioned model: the adjustment without them
+        if not (ba.compute_covariance and str(exc).startswith("covariance")):
+            raise
+        covariance_error = str(exc)
+        log.warning("final adjustment of %d images: %s; adjusted again without covariances", problem.n_images, exc)
+        result = bundle_adjust(problem, replace(ba, compute_covariance=False))
     kept = result.inlier & result.point_valid[problem.point_index]
     residual = np.linalg.norm(result.problem.reprojection_residuals(), axis=1)
     per_image = {}
@@ -203,6 +230,8 @@ def final_adjustment(block: Block, refine_intrinsics: bool, options: Reconstruct
               "rms_px": result.rms_px, "iterations": result.iterations, "rounds": result.rounds,
               "outliers_removed": int(result.num_outliers), "gauge": result.gauge.description,
               "initial_cost": result.initial_cost, "final_cost": result.final_cost, "per_image": per_image}
+    if covariance_error is not None:
+        report["covariance_error"] = covariance_error
     adjusted = result.problem
     keep_obs = np.flatnonzero(kept)
     pts = np.unique(adjusted.point_index[keep_obs])
@@ -254,7 +283,17 @@ def reconstruct(images_dir: str | Path, out_dir: str | Path, camera_file: str | 
         with _Stage(report, "features") as st:
             features = _map(pool, partial(prepare_image, options=options.features), images, "features", options.progress)
             st["points_per_level"] = {n: [len(p) for p in f.points] for n, f in zip(names, features)}
-        pairs = [(i, j) for i in range(len(images)) for j in range(i + 1, min(i + options.neighbours, len(images) - 1) + 1)]
+        with _Stage(report, "order") as st:
+            ordering = choose_order(features, cameras, names, options.order,
+                                    replace(options.ordering, seed=options.seed), pool)
+            st.update(ordering.report)
+        # from here on the images are in sequence order; names keep the files' names
+        images, paths, names, cameras, features = ([seq[v] for v in ordering.order]
+                                                   for seq in (images, paths, names, cameras, features))
+        n = len(images)
+        pairs = [(i, j) for i in range(n) for j in range(i + 1, min(i + options.neighbours, n - 1) + 1)]
+        if ordering.ring:
+            pairs += [p for p in ring_pairs(n, options.neighbours) if p not in set(pairs)]
 
         with _Stage(report, "pairs") as st:
             tasks = [(features[i], features[j], cameras[i], cameras[j], options.pairs, (options.seed, i, j)) for i, j in pairs]

@@ -64,3 +64,16 @@ def test_unreadable_matches(tmp_path, pair_files, capsys):
     assert "image.jpg" in capsys.readouterr().err
     assert main(["two-view", str(tmp_path / "none.txt"), "--camera", str(cams)]) == 2
     assert "none.txt: cannot read" in capsys.readouterr().err
+
+
+def test_reconstruct_order_option(tmp_path, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["reconstruct", str(tmp_path), "-o", str(tmp_path / "out"), "--order", "random"])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert "--order" in err and "'name', 'overlap', 'auto'" in err
+    with pytest.raises(SystemExit) as exc:
+        main(["reconstruct", "-h"])
+    assert exc.value.code == 0
+    out = capsys.readouterr().out
+    assert "--order {name,overlap,auto}" in out

@@ -47,10 +47,11 @@ def test_sample_is_reconstructed_accurately(four_image_run):
     assert 0.01 < model["sigma0"] < 1.0 and report["not_oriented"] == {}
     assert set(report["stages"]) >= {"load", "features", "pairs", "orientation", "densify", "final_adjustment",
                                      "outputs"}
-    # points seen in two images are kept as well: more than twice the points of the linked triplets
+    # points seen in two images are kept as well: the triplets keep their pairs' two-view points
+    # (TripletOptions.two_view_points="all"), the densification those of the pairs (i, i + 2)
     dense = report["stages"]["densify"]["models"][0]
     assert int(dense["points_by_track_length"]["2"]) > 0.3 * dense["points"]
-    assert res["points3D"] > 2 * dense["points_before"]
+    assert dense["points"] > dense["points_before"] and res["points3D"] > 0.8 * dense["points"]
 
 
 def test_same_seed_same_model_for_any_workers(tmp_path):
@@ -131,8 +132,10 @@ def test_an_image_that_cannot_be_oriented_splits_the_sequence_and_is_listed(tmp_
     half = read_cameras_txt(CAMERA)[1].scaled(0.5)
     write_cameras_txt(tmp_path / "cameras.txt", {1: Camera(half.model, 512, 342, half.params, 1)})
     out = tmp_path / "out"
-    assert main(["reconstruct", str(folder), "-o", str(out), "--camera", str(tmp_path / "cameras.txt"), "-q"]) == 0
+    assert main(["reconstruct", str(folder), "-o", str(out), "--camera", str(tmp_path / "cameras.txt"), "-q",
+                 "--order", "name"]) == 0
     report = json.loads((out / "report.json").read_text())
+    assert report["stages"]["order"]["chosen"] == "name" and report["stages"]["order"]["why"] == "requested"
     models = report["stages"]["final_adjustment"]["models"]
     assert [m["images"] for m in models] == [["0002.jpg", "0003.jpg", "0004.jpg"], ["0005.jpg", "0006.jpg", "0007.jpg"]]
     assert sorted(p.name for p in (out / "sparse").iterdir()) == ["0", "1"]
@@ -145,3 +148,16 @@ def test_an_image_that_cannot_be_oriented_splits_the_sequence_and_is_listed(tmp_
         res = evaluate_reconstruction(pycolmap.Reconstruction(str(out / "sparse" / str(k))), GT)
         assert res["registered"] == 3 and res["points3D"] > 100
         assert 1e-5 < res["pos_err_median"] < 0.05
+
+    # ordered by overlap, the noise image (which overlaps nothing) goes to an end: one model of six
+    out = tmp_path / "out_auto"
+    assert main(["reconstruct", str(folder), "-o", str(out), "--camera", str(tmp_path / "cameras.txt"), "-q"]) == 0
+    report = json.loads((out / "report.json").read_text())
+    order = report["stages"]["order"]
+    assert order["chosen"] == "overlap" and order["order"] == names + ["0004_noise.jpg"]
+    assert min(order["neighbour_scores"][:-1]) > 20 and order["neighbour_scores"][-1] == 0
+    assert 1.5 < order["cost"]["name"] / order["cost"]["overlap"] < 2.5 and 0 < order["seconds"] < 60
+    models = report["stages"]["final_adjustment"]["models"]
+    assert [m["images"] for m in models] == [names] and list(report["not_oriented"]) == ["0004_noise.jpg"]
+    res = evaluate_reconstruction(pycolmap.Reconstruction(str(out / "sparse" / "0")), GT)
+    assert res["registered"] == 6 and 1e-5 < res["pos_err_median"] < 0.05

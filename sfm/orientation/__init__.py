@@ -16,6 +16,10 @@ scenes as on real matches:
 - :mod:`sfm.orientation.linking`: :func:`link_two`, :func:`link_blocks` (triplets to
   quadruples, sextuples, ten-tuples, ...)
 - :mod:`sfm.orientation.sequence`: :func:`orient_sequence`, all of it for an ordered sequence
+- :mod:`sfm.orientation.ordering`: :func:`~sfm.orientation.ordering.choose_order`, the sequence
+  order from the overlap of the images (all pairs scored on a coarse level, a travelling-salesman
+  path, rings); it works on the prepared images of :mod:`matching.pairs`, so it is imported from
+  its module, not from this package
 - :mod:`sfm.orientation.densify`: :func:`densify_block`, all points of an oriented block from
   every pair's correspondences (tracks of two and more images, one physical point per track)
 

@@ -32,6 +32,21 @@ A triplet ``(a, b, c)`` of an ordered sequence (``(i, i+1, i+2)``) is oriented a
    (:func:`sfm.orientation.block.adjust_block`; the keypoints' covariances, e.g. from LSM,
    as weights).
 
+**Chained fallback** (``chain_fallback``). Under wide baselines the pair ``(a, c)`` is the first
+to fail (on the Middlebury rings, 23 degrees between neighbours, most pairs ``(i, i+2)`` do not
+orient). Camera ``c`` then comes from the pair ``(b, c)`` chained to ``(a, b)``: the same steps
+rooted at ``b``. Its common points are keypoints of ``b`` matched in both pairs; but ``b`` is the
+second image of ``(a, b)`` (LSM positions) and the first of ``(b, c)`` (Förstner points), the two
+pairs select their points independently, and under such baselines the LSM position of a corner
+lies up to 1-2 px from the Förstner point of the same corner, so only a few percent of the
+matches share a keypoint of ``b``. Mutual nearest keypoints within ``chain_tolerance_px`` are
+therefore joined (:func:`snap_keypoints`; on the temple ring this doubles the common points).
+Where ``(a, c)`` has no pose at all, ``chain_min_points`` common points suffice (they only carry
+the scale of ``b-c``), and the chained triplet (with ``two_view_points="all"`` every triplet)
+keeps the points of its pairs ``(a, b)`` and ``(b, c)`` seen in two images as well: they hold its
+relative orientations in the bundle adjustment, and its links to the neighbouring triplets find
+their common points among them.
+
 Gauge of the result: world = camera frame of ``a``, unit = distance between the centres of
 ``a`` and ``b`` (1 before and after the bundle adjustment; see :mod:`sfm.orientation.block`).
 
@@ -48,6 +63,7 @@ from dataclasses import dataclass, field, replace
 from typing import Sequence
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from sfm.geometry.camera import Camera
 from sfm.geometry.rigid import Rigid3
@@ -58,6 +74,8 @@ from sfm.orientation.inputs import Keypoints, PairCorrespondences, SequenceMatch
 from sfm.orientation.tracks import one_to_one, triplet_tracks
 from sfm.validation import check_fields_at_least, positive
 
+#: Which triplets keep their two-view points (:attr:`TripletOptions.two_view_points`).
+TWO_VIEW_POINTS = ("none", "chained", "all")
 #: Consistency factor of the median absolute deviation for a Gaussian.
 _MAD_SCALE = 1.4826
 
@@ -84,6 +102,26 @@ class TripletOptions:
     chain_fallback : where the pair (a, c) has no pose or gives no consistent triplet, orient
         camera c from the pair (b, c) chained to (a, b) instead (wide baselines, where the pair
         of every second image is the first to fail)
+    chain_tolerance_px : in a chained triplet, a keypoint of b matched in (a, b) (where b is the
+        second image, an LSM position) and one matched in (b, c) (a Förstner point of b) are one
+        point when they are mutual nearest neighbours within this distance, pixels (0: only
+        identical keypoints): the two pairs select their points independently, and under a wide
+        baseline the LSM position of a corner lies up to 1-2 px from the Förstner point of the
+        same corner, so that few keypoints are identical (see :func:`snap_keypoints`)
+    chain_min_points : a chained triplet whose pair (a, c) has no pose at all (the wide-baseline
+        case the fallback is for) needs this many common points with a usable scale ratio and this
+        many points after the three-ray check and the bundle adjustment (instead of
+        ``min_common_points`` and ``min_points``): both of its pairs are oriented on their own
+        (by at least 20 inliers each in :mod:`matching.pairs`), its three-view points only carry
+        the scale of b-c and check it. Where (a, c) has a pose but gives no consistent triplet,
+        the chained one needs as many points as any triplet
+    two_view_points : which triplets also keep the points of their pairs (a, b) and (b, c) seen
+        in two of their images (triangulated and checked as in the three-ray check): ``"all"``,
+        ``"chained"`` (only those of the chained fallback) or ``"none"`` (three-view points only,
+        Mayer). They hold the relative orientations in the bundle adjustment, and the links to the
+        neighbouring triplets find their common points among them (the pair (b, c) is in the next
+        triplet too), where the few three-view points of a weakly textured or wide-baseline
+        triplet would rarely be common
     seed : base seed; triplet ``(a, b, c)`` draws from ``default_rng([seed, a, b, c])``
     blas_threads : BLAS threads during :func:`orient_triplets` (None: leave as they are)
     """
@@ -97,6 +135,9 @@ class TripletOptions:
     min_points: int = 20
     adjust: AdjustOptions = field(default_factory=AdjustOptions)
     chain_fallback: bool = True
+    chain_tolerance_px: float = 1.5
+    chain_min_points: int = 10
+    two_view_points: str = "chained"
     seed: int = 0
     blas_threads: int | None = 1
 
@@ -105,12 +146,15 @@ class TripletOptions:
             raise ValueError(f"two_view: expected TwoViewOptions, got {type(self.two_view).__name__}")
         if not isinstance(self.adjust, AdjustOptions):
             raise ValueError(f"adjust: expected AdjustOptions, got {type(self.adjust).__name__}")
-        check_fields_at_least(self, 1, "min_common_points", "min_points")
+        check_fields_at_least(self, 1, "min_common_points", "min_points", "chain_min_points")
+        check_fields_at_least(self, 0, "chain_tolerance_px")
         check_fields_at_least(self, 0, "seed", "min_angle_deg", "scale_min_angle_deg")
         positive("max_reproj_px", self.max_reproj_px)
         positive("scale_outlier_sigmas", self.scale_outlier_sigmas)
         if not isinstance(self.chain_fallback, bool):
             raise ValueError(f"chain_fallback: expected a bool, got {self.chain_fallback!r}")
+        if self.two_view_points not in TWO_VIEW_POINTS:
+            raise ValueError(f"two_view_points: must be one of {TWO_VIEW_POINTS}, got {self.two_view_points!r}")
 
 
 @dataclass(frozen=True, eq=False)
@@ -387,6 +431,44 @@ def _observation_arrays(images: Sequence[int], keypoints: Sequence[Keypoints], t
     return point, np.asarray(images, np.int64)[view], keypoint, pixel, cov
 
 
+def _with_two_view_points(triplet: TripletInput, poses: Sequence[Rigid3], tracks: np.ndarray, points: np.ndarray,
+                          obs: tuple, *pairs: tuple, options: TripletOptions) -> tuple[np.ndarray, tuple, dict]:
+    """The points and observations of a triplet's three-view ``tracks (T, 3)`` with the two-view
+    points of ``pairs`` added: each ``((u, v), keys (M, 2))`` gives the inlier keypoint pairs of
+    views ``u, v``; those of keypoints not in any track yet are triangulated from their two rays
+    and checked as in :func:`three_ray_check`. Returns points, observation arrays and counts."""
+    used = [set(tracks[:, k].tolist()) for k in range(3)]
+    all_points, parts, counts = [points], [obs], {}
+    offset = len(points)
+    for (u, v), keys in pairs:
+        keys = np.asarray(keys, np.int64).reshape(-1, 2)
+        fresh = np.array([ka not in used[u] and kb not in used[v] for ka, kb in keys], bool) if len(keys) else \
+            np.zeros(0, bool)
+        keys = keys[fresh]
+        xn = np.stack([_normalized(triplet.cameras[u], triplet.keypoints[u], keys[:, 0]),
+                       _normalized(triplet.cameras[v], triplet.keypoints[v], keys[:, 1])], axis=1).reshape(-1, 2, 2)
+        pts, ok, _ = three_ray_check(xn, (poses[u], poses[v]), (triplet.cameras[u], triplet.cameras[v]),
+                                     options.max_reproj_px, options.min_angle_deg)
+        keys = keys[ok]
+        counts[f"{triplet.images[u]}-{triplet.images[v]}"] = {"candidates": int(len(ok)), "accepted": int(ok.sum())}
+        if not len(keys):
+            continue
+        used[u].update(keys[:, 0].tolist())
+        used[v].update(keys[:, 1].tolist())
+        point, image, keypoint, pixel, cov = _observation_arrays((triplet.images[u], triplet.images[v]),
+                                                                 (triplet.keypoints[u], triplet.keypoints[v]), keys)
+        if obs[4] is not None and cov is None:
+            cov = np.full((len(point), 2, 2), np.nan)
+        parts.append((point + offset, image, keypoint, pixel, cov))
+        all_points.append(pts[ok])
+        offset += len(keys)
+    has_cov = any(p[4] is not None for p in parts)
+    merged = tuple(np.concatenate([p[k] for p in parts]) for k in range(4))
+    cov = (np.concatenate([p[4] if p[4] is not None else np.full((len(p[0]), 2, 2), np.nan) for p in parts])
+           if has_cov else None)
+    return np.vstack(all_points), (*merged, cov), counts
+
+
 def _failed(images, reason: str, report: dict, t0: float, ratio: float = float("nan")) -> TripletModel:
     report.update(success=False, reason=reason, seconds=round(time.perf_counter() - t0, 4))
     return TripletModel(tuple(images), False, reason, None, ratio, report)
@@ -449,12 +531,35 @@ def orient_triplet(triplet: TripletInput, options: TripletOptions | None = None,
             reasons.append(f"pair ({b}, {c}): {bc.reason}")
         else:
             model = _solve_triplet(triplet, ab, bc.keypoints, bc.pose, _one_to_one_keys(triplet.pair_ac), "bc",
-                                   options, report, t0)
+                                   options, report, t0, relaxed=ac.pose is None)
             if model.success:
                 return model
             report["failed_via_bc"] = model.reason
             reasons.append(model.reason)
     return _failed(triplet.images, reasons[0], report, t0, float("nan") if model is None else model.baseline_ratio)
+
+
+def snap_keypoints(moving: np.ndarray, fixed: np.ndarray, xy: np.ndarray,
+                   tolerance_px: float) -> tuple[np.ndarray, int]:
+    """Keypoints ``moving (M,)`` of one image replaced by keypoints of ``fixed (F,)`` of the same image
+    where the two are mutual nearest neighbours (by their pixels ``xy (K, 2)``) within
+    ``tolerance_px``; one to one. Returns the new ids (M,) and how many changed."""
+    moving = np.asarray(moving, np.int64)
+    fixed = np.unique(np.asarray(fixed, np.int64))
+    if tolerance_px <= 0 or len(moving) == 0 or len(fixed) == 0:
+        return moving.copy(), 0
+    pm, pf = xy[moving], xy[fixed]
+    ok_m, ok_f = np.isfinite(pm).all(axis=1), np.isfinite(pf).all(axis=1)
+    if not ok_m.any() or not ok_f.any():
+        return moving.copy(), 0
+    fi = np.flatnonzero(ok_f)
+    mi = np.flatnonzero(ok_m)
+    d_m, nn_m = cKDTree(pf[fi]).query(pm[mi])  # moving -> nearest fixed
+    _, nn_f = cKDTree(pm[mi]).query(pf[fi])  # fixed -> nearest moving
+    mutual = (nn_f[nn_m] == np.arange(len(mi))) & (d_m <= tolerance_px)
+    out = moving.copy()
+    out[mi[mutual]] = fixed[fi[nn_m[mutual]]]
+    return out, int((out != moving).sum())
 
 
 def _one_to_one_keys(pair: PairCorrespondences | None) -> np.ndarray | None:
@@ -467,21 +572,27 @@ def _one_to_one_keys(pair: PairCorrespondences | None) -> np.ndarray | None:
 
 def _solve_triplet(triplet: TripletInput, ab: _Oriented, third_keys: np.ndarray, third_pose: Rigid3,
                    other_keys: np.ndarray | None, via: str, options: TripletOptions, report: dict,
-                   t0: float) -> TripletModel:
+                   t0: float, relaxed: bool = False) -> TripletModel:
     """Tracks, scale, three-ray check and bundle adjustment of a triplet whose camera c comes from
     the pair (a, c) (``via="ac"``: ``third_pose = c_from_a``) or (b, c) (``via="bc"``: ``c_from_b``);
     ``third_keys`` are that pair's inlier keypoint pairs, ``other_keys`` those of the remaining
-    pair (the one that confirms or contradicts the tracks), or None."""
+    pair (the one that confirms or contradicts the tracks), or None; ``relaxed``: the chained
+    triplet needs ``chain_min_points`` only (the pair (a, c) has no pose)."""
     a, b, c = triplet.images
     cam_a, cam_b, cam_c = triplet.cameras
     kp_a, kp_b, kp_c = triplet.keypoints
     report["camera_c_from"] = f"pair ({a}, {c})" if via == "ac" else f"pair ({b}, {c}) chained to ({a}, {b})"
+    min_common, min_points = options.min_common_points, options.min_points
     if via == "ac":
         tracks = triplet_tracks(ab.keypoints, third_keys, other_keys)
         kp = tracks.keypoints
     else:  # rooted at b: pairs b-a and b-c, confirmed by a-c; columns back to (a, b, c)
-        tracks = triplet_tracks(ab.keypoints[:, ::-1], third_keys, other_keys)
+        if relaxed:
+            min_common = min_points = min(options.chain_min_points, options.min_common_points, options.min_points)
+        b_keys, snapped = snap_keypoints(ab.keypoints[:, 1], third_keys[:, 0], kp_b.xy, options.chain_tolerance_px)
+        tracks = triplet_tracks(np.stack([b_keys, ab.keypoints[:, 0]], axis=1), third_keys, other_keys)
         kp = tracks.keypoints[:, [1, 0, 2]]
+        report["snapped_keypoints_b"] = snapped
     report["tracks"] = tracks.counts
 
     t1 = time.perf_counter()
@@ -495,7 +606,7 @@ def _solve_triplet(triplet: TripletInput, ab: _Oriented, third_keys: np.ndarray,
         scale = estimate_scale(xn[d, 1], xn[d, 0], xn[d, 2], ab.pose.inverse(), third_pose,
                                options.scale_min_angle_deg, options.scale_outlier_sigmas)
     report["baseline_ratio"] = scale.report
-    if scale.inlier.sum() < options.min_common_points:
+    if scale.inlier.sum() < min_common:
         counts = tracks.counts
         first = a if via == "ac" else b
         return _failed(triplet.images, f"too few common points: {int(scale.inlier.sum())} with a usable scale ratio "
@@ -503,7 +614,7 @@ def _solve_triplet(triplet: TripletInput, ab: _Oriented, third_keys: np.ndarray,
                                        f"{counts['conflicts']} of them contradicted by the third pair, "
                                        f"{int(scale.usable.sum())} triangulated "
                                        f"under at least {options.scale_min_angle_deg} deg in both), "
-                                       f"need {options.min_common_points}", report, t0)
+                                       f"need {min_common}", report, t0)
     s = scale.ratio
     scaled = Rigid3(third_pose.rotation, s * third_pose.translation)
     c_from_a = scaled if via == "ac" else scaled * ab.pose
@@ -517,19 +628,27 @@ def _solve_triplet(triplet: TripletInput, ab: _Oriented, third_keys: np.ndarray,
                                                  options.min_angle_deg)
     report["three_ray_check"] = {"checked": len(kp), "accepted": int(accepted.sum()), "rejected": rejected}
     report["seconds_three_ray_check"] = round(time.perf_counter() - t1, 4)
-    if accepted.sum() < options.min_points:
+    if accepted.sum() < min_points:
         return _failed(triplet.images, f"too few points after the three-ray check: {int(accepted.sum())} of "
-                                       f"{len(kp)}, need {options.min_points}", report, t0, s)
+                                       f"{len(kp)}, need {min_points}", report, t0, s)
 
     obs = _observation_arrays(triplet.images, triplet.keypoints, kp[accepted])
-    block = make_block(triplet.images, triplet.cameras, poses, points[accepted], *obs)
+    points = points[accepted]
+    if options.two_view_points == "all" or (via == "bc" and options.two_view_points == "chained"):
+        if via == "bc":  # pairs (a, b), its b snapped, and (b, c)
+            pairs = [((0, 1), np.stack([ab.keypoints[:, 0], b_keys], axis=1)), ((1, 2), third_keys)]
+        else:  # pairs (a, b) and, when given, (b, c)
+            pairs = [((0, 1), ab.keypoints)] + ([((1, 2), other_keys)] if other_keys is not None else [])
+        points, obs, added = _with_two_view_points(triplet, poses, kp[accepted], points, obs, *pairs, options=options)
+        report["two_view_points"] = added
+    block = make_block(triplet.images, triplet.cameras, poses, points, *obs)
     adjusted = adjust_block(block, options.adjust)
     report["bundle"] = adjusted.report
     if not adjusted.success:
         return _failed(triplet.images, adjusted.reason, report, t0, s)
-    if adjusted.block.n_points < options.min_points:
+    if adjusted.block.n_points < min_points:
         return _failed(triplet.images, f"too few points after the bundle adjustment: {adjusted.block.n_points}, "
-                                       f"need {options.min_points}", report, t0, s)
+                                       f"need {min_points}", report, t0, s)
     centers = adjusted.block.centers()
     report["baseline_ratio_adjusted"] = float(np.linalg.norm(centers[2] - centers[0])
                                               / np.linalg.norm(centers[1] - centers[0]))
