@@ -385,15 +385,21 @@ def test_results_do_not_depend_on_the_block_size(affine_pair):
                              ref)
 
 
+def _perturbed_grid(affine_pair, seed: int):
+    """Noisy copies of the affine pair (seeds ``seed + 1``, ``seed + 2``), a grid of template centres,
+    their true positions in image 2 and starts up to 1.5 px off: ``a, b, x1, truth, start``."""
+    im1, im2, t = affine_pair
+    rng = np.random.default_rng(seed)
+    a, b = add_noise(im1, seed + 1), add_noise(im2, seed + 2)
+    x1 = grid_points(35, 125, 6, rng)
+    truth = x1 @ AFFINE.T + t
+    return a, b, x1, truth, truth + rng.uniform(-1.5, 1.5, x1.shape)
+
+
 def test_coarse_phase_reaches_the_same_solution(affine_pair):
     """The coarse phase only brings the start closer: the result is that of the whole template
     (within the tolerance), with fewer full-template iterations."""
-    im1, im2, t = affine_pair
-    rng = np.random.default_rng(95)
-    a, b = add_noise(im1, 96), add_noise(im2, 97)
-    x1 = grid_points(35, 125, 6, rng)
-    truth = x1 @ AFFINE.T + t
-    start = truth + rng.uniform(-1.5, 1.5, x1.shape)
+    a, b, x1, truth, start = _perturbed_grid(affine_pair, 95)
     plain = least_squares_match(a, b, x1, start, options=LsmOptions(patch_size=25, coarse_step=1, tolerance=1e-4))
     coarse = least_squares_match(a, b, x1, start, options=LsmOptions(patch_size=25, coarse_step=2, tolerance=1e-4))
     both = plain.success & coarse.success
@@ -408,12 +414,7 @@ def test_relaxed_steps_reach_the_same_solution(affine_pair):
     """Over-relaxed Gauss-Newton steps converge to the fixed point of plain Gauss-Newton (the same
     matches, within the tolerance); here, without model misfit, Gauss-Newton converges fast and the
     relaxation costs at most a few iterations."""
-    im1, im2, t = affine_pair
-    rng = np.random.default_rng(98)
-    a, b = add_noise(im1, 99), add_noise(im2, 100)
-    x1 = grid_points(35, 125, 6, rng)
-    truth = x1 @ AFFINE.T + t
-    start = truth + rng.uniform(-1.5, 1.5, x1.shape)
+    a, b, x1, _, start = _perturbed_grid(affine_pair, 98)
     runs = {w: least_squares_match(a, b, x1, start, options=LsmOptions(patch_size=25, tolerance=1e-4, max_relaxation=w,
                                                                         max_coarse_relaxation=min(w, 1.2)))
             for w in (1.0, 1.5)}
