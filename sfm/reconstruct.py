@@ -35,12 +35,15 @@ The stages, each timed and recorded in the report:
 Work that is independent (features, pairs, triplets, links) goes through one
 ``concurrent.futures`` executor (``--workers N`` processes; a Dask ``distributed`` client's
 executor can be passed in); every random choice is seeded from ``seed`` and the images concerned,
-so the result is the same for any number of workers.
+so the result is the same for any number of workers. Our own process pool is forked anew after the
+features, so that its workers inherit them and a pair task names its two images by index (an
+executor passed in gets the features with every task).
 """
 
 from __future__ import annotations
 
 import logging
+import multiprocessing
 import time
 from concurrent.futures import Executor, ProcessPoolExecutor
 from dataclasses import dataclass, field, replace
@@ -52,7 +55,7 @@ import numpy as np
 from tqdm import tqdm
 
 from matching.image_io import Image, ImageError, load_image
-from matching.pairs import FeatureOptions, PairMatches, PairOptions, match_pair, prepare_image
+from matching.pairs import FeatureOptions, ImageFeatures, PairMatches, PairOptions, match_pair, prepare_image
 from sfm.bundle import BundleOptions, BundleProblem, bundle_adjust
 from sfm.bundle.covariance import center_covariance
 from sfm.geometry.camera import Camera
@@ -165,9 +168,28 @@ def _map(executor: Executor | None, fn: Callable, items: Sequence, desc: str, pr
         bar.close()
 
 
+#: The prepared images, inherited by the forked worker processes of our own pool (see
+#: :func:`_inheriting_pool`): a pair task then names its images by index instead of carrying
+#: their pyramids (68 MB per 6-Mpixel image) through a pipe.
+_INHERITED_FEATURES: list[ImageFeatures] = []
+
+
 def _match_task(task: tuple) -> PairMatches:
     f1, f2, cam1, cam2, pair_options, seed = task
+    if isinstance(f1, int):  # indices into the features inherited from the parent process
+        f1, f2 = _INHERITED_FEATURES[f1], _INHERITED_FEATURES[f2]
     return match_pair(f1, f2, cam1, cam2, pair_options, np.random.default_rng(list(seed)))
+
+
+def _inheriting_pool(pool: ProcessPoolExecutor, workers: int, features: list[ImageFeatures]) -> ProcessPoolExecutor | None:
+    """A new pool of ``workers`` processes forked after ``features`` were stored for them to inherit
+    (the old ``pool`` is shut down); None where processes cannot be forked (the caller keeps
+    ``pool`` and sends the features with the tasks)."""
+    if "fork" not in multiprocessing.get_all_start_methods():
+        return None
+    pool.shutdown()
+    _INHERITED_FEATURES[:] = features
+    return ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("fork"))
 
 
 def _load(paths: Iterable[Path]) -> tuple[list[Image], list[Path], dict]:
@@ -295,8 +317,13 @@ def reconstruct(images_dir: str | Path, out_dir: str | Path, camera_file: str | 
         if ordering.ring:
             pairs += [p for p in ring_pairs(n, options.neighbours) if p not in set(pairs)]
 
+        refs: Sequence = features
+        if own_pool:
+            forked = _inheriting_pool(pool, options.workers, features)
+            if forked is not None:
+                pool, refs = forked, range(len(features))
         with _Stage(report, "pairs") as st:
-            tasks = [(features[i], features[j], cameras[i], cameras[j], options.pairs, (options.seed, i, j)) for i, j in pairs]
+            tasks = [(refs[i], refs[j], cameras[i], cameras[j], options.pairs, (options.seed, i, j)) for i, j in pairs]
             results = _map(pool, _match_task, tasks, "pairs", options.progress)
             matches: dict[tuple[int, int], PairMatches] = dict(zip(pairs, results))
             st["pairs"] = {f"{names[i]}|{names[j]}": {"matches": len(m), "decision": m.two_view.decision if m.two_view else None,
@@ -335,6 +362,7 @@ def reconstruct(images_dir: str | Path, out_dir: str | Path, camera_file: str | 
     finally:
         if own_pool:
             pool.shutdown()
+            _INHERITED_FEATURES.clear()
 
 
 def _why_not(v: int, seq_report: dict, matches: dict, names: list[str]) -> str:
