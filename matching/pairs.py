@@ -26,6 +26,9 @@ correlation patches of each level are cached in it on first use).
    ``min_matches`` inliers. If that fails, the next finer level is tried (``start_attempts``
    levels in all), and finally the seed matches of all the attempted levels together, on the
    finest of them (each level contributes other points).
+   A pair whose orientation is known from elsewhere (:class:`PairSeed`: matches and a relative
+   pose, e.g. of the pair matched the other way round) skips the all-against-all correlation: its
+   start level (``seed_level``) is matched guided by the seed, as the start level matched again.
 2. **Down the pyramid.** On each finer level down to ``finest_level``, a point ``j`` of image 2
    is a candidate for point ``i`` of image 1 only within the *epipolar band* of ``i`` under the
    essential matrix of the previous level (half width ``band_px`` pixels of this level, widened to
@@ -100,7 +103,8 @@ from matching.lsm import LsmOptions, LsmResult, least_squares_match
 from matching.pyramid import DEFAULT_SIGMA, DEFAULT_TOP_SIZE, Pyramid, build_pyramid, level_to_level
 from matching.tracking import TrackOptions, to_finer_level, track_to_level0
 from sfm.geometry.camera import Camera
-from sfm.geometry.essential import homogeneous
+from sfm.geometry.essential import essential_from_pose, homogeneous, sampson_error
+from sfm.geometry.rigid import Rigid3
 from sfm.geometry.two_view import TwoViewOptions, TwoViewResult, estimate_two_view
 from sfm.validation import in_range, positive
 
@@ -284,6 +288,10 @@ class PairOptions:
     rematch_start : match the start level a second time, guided by its first orientation (as a
         guided level, with ``lsm``): the epipolar band admits partners that are not the mutual best
         over the whole image
+    seed_level : the level a pair with a :class:`PairSeed` starts on (guided by the seed, as the
+        start level matched again); None: the start level of the pair (:func:`_start_level`), so
+        that it goes down the pyramid like any pair. Clipped to the pyramids' common levels and
+        ``finest_level``
     search_below : a guided level above ``finest_level`` (or the start level matched again) whose
         point-to-point candidates give fewer LSM matches than this also searches along the epipolar
         lines: every unmatched point of image 1 is correlated with image 2 at every ``search_step``
@@ -333,6 +341,7 @@ class PairOptions:
         default_factory=lambda: LsmOptions(tolerance=0.01, max_iterations=40, max_sigma=0.3))
     start_min_matches: int = 15
     rematch_start: bool = True
+    seed_level: int | None = None
     search_below: int = 100
     search_below_finest: int = 200
     search_step: float = 1.0
@@ -374,6 +383,8 @@ class PairOptions:
         _check_int("start_min_matches", self.start_min_matches, 5)
         if not isinstance(self.rematch_start, bool):
             raise ValueError(f"rematch_start: expected a bool, got {self.rematch_start!r}")
+        if self.seed_level is not None:
+            _check_int("seed_level", self.seed_level, 0)
         _check_int("search_below", self.search_below, 0)
         _check_int("search_below_finest", self.search_below_finest, 0)
         positive("search_step", self.search_step)
@@ -384,6 +395,53 @@ class PairOptions:
         _check_type("lsm_level0_large", self.lsm_level0_large, LsmOptions)
         positive("large_image_pixels", self.large_image_pixels)
         _check_type("two_view", self.two_view, TwoViewOptions)
+
+
+@dataclass(frozen=True, eq=False)
+class PairSeed:
+    """A start of :func:`match_pair` known from elsewhere: matches of the pair and a relative pose
+    that they fit, e.g. the pair matched the other way round (image 2 as image 1).
+
+    With a seed the all-against-all correlation of the start level is skipped: the seed level
+    (``PairOptions.seed_level``) is matched guided by the seed, as the start level matched again
+    (the epipolar band of the seed's essential matrix, the disparity window predicted by the seed
+    matches), and oriented; the pair then goes down the pyramid as usual. A seed that does not
+    fit the images fails the pair like a start level without orientation.
+
+    Attributes
+    ----------
+    x1 : (M, 2) level-0 pixels in image 1, M >= 5
+    x2 : (M, 2) level-0 pixels in image 2
+    cam2_from_cam1 : the relative pose of the two cameras (only the direction of its translation
+        counts; it must not be zero)
+    """
+
+    x1: np.ndarray
+    x2: np.ndarray
+    cam2_from_cam1: Rigid3
+
+    def __post_init__(self) -> None:
+        x1, x2 = np.array(self.x1, np.float64), np.array(self.x2, np.float64)
+        for name, x in (("x1", x1), ("x2", x2)):
+            if x.ndim != 2 or x.shape[1] != 2 or not np.isfinite(x).all():
+                raise ValueError(f"{name}: expected finite (M, 2) pixels, got shape {x.shape}")
+        if len(x1) != len(x2) or len(x1) < 5:
+            raise ValueError(f"x1, x2: expected the same number M >= 5 of matches, got {len(x1)} and {len(x2)}")
+        _check_type("cam2_from_cam1", self.cam2_from_cam1, Rigid3)
+        if not np.linalg.norm(self.cam2_from_cam1.translation) > 0:
+            raise ValueError("cam2_from_cam1: the translation must not be zero")
+        object.__setattr__(self, "x1", x1)
+        object.__setattr__(self, "x2", x2)
+
+    def __len__(self) -> int:
+        return len(self.x1)
+
+    @staticmethod
+    def reversed(matches: "PairMatches") -> "PairSeed":
+        """The seed of the pair matched the other way round from its :class:`PairMatches` (oriented)."""
+        if matches.two_view is None or matches.two_view.cam2_from_cam1 is None or len(matches) < 5:
+            raise ValueError("matches: expected an oriented pair with at least 5 matches")
+        return PairSeed(matches.x2, matches.x1, matches.two_view.cam2_from_cam1.inverse())
 
 
 @dataclass(frozen=True, eq=False)
@@ -892,6 +950,64 @@ def _start(f1: ImageFeatures, f2: ImageFeatures, start: int, cams1: list[Camera]
     return None, result, "; ".join(reasons)
 
 
+def _local_affines(x1: np.ndarray, x2: np.ndarray, k: int = 8) -> np.ndarray:
+    """(M, 2, 2) affine parts of the map ``x1 -> x2`` of matches ``(M, 2)``, each fitted by least
+    squares to its ``k`` nearest matches in image 1 (itself included); the identity where they are
+    fewer than 4, nearly collinear (spread below 1 px) or give a degenerate map (determinant
+    outside [1/4, 4] or negative)."""
+    m = len(x1)
+    A = np.broadcast_to(np.eye(2), (m, 2, 2)).copy()
+    k = min(k, m)
+    if k < 4:
+        return A
+    _, nn = cKDTree(x1).query(x1, k=k)
+    d1 = x1[nn] - x1[nn].mean(axis=1, keepdims=True)  # (M, k, 2)
+    d2 = x2[nn] - x2[nn].mean(axis=1, keepdims=True)
+    N = np.einsum("mki,mkj->mij", d1, d1)
+    ok = np.linalg.eigvalsh(N)[:, 0] / k > 1.0
+    if ok.any():
+        At = np.linalg.solve(N[ok], np.einsum("mki,mkj->mij", d1[ok], d2[ok]))  # d2 = d1 A^T
+        fit = np.swapaxes(At, 1, 2)
+        det = np.linalg.det(fit)
+        good = (det > 0.25) & (det < 4.0)
+        idx = np.flatnonzero(ok)[good]
+        A[idx] = fit[good]
+    return A
+
+
+def _seeded_start(f1: ImageFeatures, f2: ImageFeatures, seed: PairSeed, level: int, cams1: list[Camera],
+                  cams2: list[Camera], options: PairOptions, rng: np.random.Generator, report: dict):
+    """The start from a :class:`PairSeed`: ``level`` matched guided by the seed's matches and pose
+    (as the start level matched again) and oriented; returns (matches, result, why) as :func:`_start`."""
+    c1, c2 = cams1[level], cams2[level]
+    x1, x2 = level_to_level(seed.x1, 0, level), level_to_level(seed.x2, 0, level)
+    pose = seed.cam2_from_cam1
+    pose = Rigid3(pose.rotation, pose.translation / np.linalg.norm(pose.translation))
+    E = essential_from_pose(pose)
+    n1, n2 = c1.cam_from_img(x1), c2.cam_from_img(x2)
+    usable = np.isfinite(n1).all(axis=1) & np.isfinite(n2).all(axis=1)
+    m = int(usable.sum())
+    info = {"level": level, "seeded": True, "seed_matches": len(seed)}
+    if m < 5:
+        report["levels"].append(info)
+        return None, None, f"the seed has {m} usable matches on level {level}, fewer than 5"
+    x1, x2, n1, n2 = x1[usable], x2[usable], n1[usable], n2[usable]
+    sampson = sampson_error(E, n1, n2, c1.focal, c2.focal)
+    rms = float(np.sqrt(np.mean(sampson**2)))
+    info["seed_sampson_rms_px"] = round(rms, 4)
+    report["levels"].append(info)
+    idx = np.full(m, -1, np.intp)
+    seeds = _LevelMatches(level, idx, idx.copy(), x1, x2, _local_affines(x1, x2),
+                          np.broadcast_to(np.eye(2), (m, 2, 2)).copy(), np.ones(m), np.zeros(m))
+    result = TwoViewResult(True, "essential", cam2_from_cam1=pose, essential_pose=pose, E=E / np.linalg.norm(E),
+                           inlier_mask=np.ones(m, bool), sampson_rms_px=rms, message="seed")
+    matches, result, why = _start_again(f1, f2, seeds, result, cams1, cams2, options, rng, report,
+                                        f"the seed level {level}")
+    if not why:
+        report["start_level"] = level
+    return matches, result, why
+
+
 def _check_camera(name: str, camera, features: ImageFeatures) -> None:
     _check_type(name, camera, Camera)
     if (camera.height, camera.width) != features.shape:
@@ -900,7 +1016,8 @@ def _check_camera(name: str, camera, features: ImageFeatures) -> None:
 
 
 def match_pair(features1: ImageFeatures, features2: ImageFeatures, camera1: Camera, camera2: Camera,
-               options: PairOptions | None = None, rng: np.random.Generator | None = None) -> PairMatches:
+               options: PairOptions | None = None, rng: np.random.Generator | None = None,
+               seed: PairSeed | None = None) -> PairMatches:
     """Match and orient an image pair down the pyramid (see the module docstring).
 
     Parameters
@@ -909,6 +1026,9 @@ def match_pair(features1: ImageFeatures, features2: ImageFeatures, camera1: Came
     camera1, camera2 : the cameras of the level-0 images (same size as them)
     options : :class:`PairOptions`
     rng : seeded generator for the robust estimation (default: from ``options.two_view.seed``)
+    seed : a start known from elsewhere (:class:`PairSeed`, e.g. the pair matched the other way
+        round): the all-against-all start is then skipped, ``options.seed_level`` is matched guided
+        by it
 
     Returns
     -------
@@ -930,12 +1050,21 @@ def match_pair(features1: ImageFeatures, features2: ImageFeatures, camera1: Came
         report["seconds"] = round(time.perf_counter() - t_start, 4)
         return result
 
+    if seed is not None:
+        _check_type("seed", seed, PairSeed)
     start = _start_level(features1, features2, opt)
     if start is None:
         return done(PairMatches.failed(report, f"finest_level {opt.finest_level} is above the pyramids' common levels"))
+    if seed is not None and opt.seed_level is not None:
+        top = min(len(features1.pyramid), len(features2.pyramid)) - 1
+        start = max(min(opt.seed_level, top), opt.finest_level)
     cams1 = [camera1.scaled(0.5**lv) for lv in range(start + 1)]
     cams2 = [camera2.scaled(0.5**lv) for lv in range(start + 1)]
-    matches, result, why = _start(features1, features2, start, cams1, cams2, opt, rng, report)
+    if seed is not None:
+        report["seeded"] = True
+        matches, result, why = _seeded_start(features1, features2, seed, start, cams1, cams2, opt, rng, report)
+    else:
+        matches, result, why = _start(features1, features2, start, cams1, cams2, opt, rng, report)
     if why:
         return done(PairMatches.failed(report, why, result))
     start = report["start_level"]

@@ -17,7 +17,12 @@ The stages, each timed and recorded in the report:
 4. **Pairs** ``(i, i + 1)`` and ``(i, i + 2)`` of that order (and, on a ring, the pairs as
    close across the cut, whose points close the ring in the densification and the final
    adjustment): matched down the pyramid and oriented on every level, tracked to full
-   resolution with LSM (:func:`matching.pairs.match_pair`).
+   resolution with LSM (:func:`matching.pairs.match_pair`). Where a triplet's pair ``(i, i + 2)``
+   failed or is weak (wide baselines: on the Middlebury rings most of them), camera ``i + 2`` will
+   be chained through image ``i + 1``; the pair ``(i, i + 1)`` is then also matched the other way
+   round, seeded by its own matches and pose (``ReconstructOptions.reverse_below``), so that the
+   Förstner points of ``i + 1`` are matched in both pairs of the chain (the temple ring: 16
+   images instead of 13).
 5. **Orientation** (:func:`sfm.orientation.orient_sequence`): calibrated triplets, hierarchical
    linking over two common images, a robust bundle adjustment after each link; a link that fails
    leaves separate models.
@@ -52,10 +57,11 @@ from pathlib import Path
 from typing import Callable, Iterable, Sequence
 
 import numpy as np
+from scipy.spatial import cKDTree
 from tqdm import tqdm
 
 from matching.image_io import Image, ImageError, load_image
-from matching.pairs import FeatureOptions, ImageFeatures, PairMatches, PairOptions, match_pair, prepare_image
+from matching.pairs import FeatureOptions, ImageFeatures, PairMatches, PairOptions, PairSeed, match_pair, prepare_image
 from sfm.bundle import BundleOptions, BundleProblem, bundle_adjust
 from sfm.bundle.covariance import center_covariance
 from sfm.geometry.camera import Camera
@@ -87,6 +93,16 @@ class ReconstructOptions:
         points (``TripletOptions.two_view_points="all"``), which the links between weakly
         textured triplets need (the Middlebury dino ring: two models of six images instead of
         four of three to five)
+    reverse_below : a triplet ``(i, i+1, i+2)`` whose pair ``(i, i+2)`` has fewer matches than this
+        (failed, as under the wide baselines of a ring, or weak) is likely to need camera ``i+2``
+        chained through image ``i+1`` (:mod:`sfm.orientation.triplets`), whose common points are
+        the Förstner points of ``i+1`` matched in both of its pairs. ``i+1`` is the second image
+        of the pair ``(i, i+1)``, so that pair is also matched the other way round, seeded by its
+        own matches and pose (:class:`matching.pairs.PairSeed`, no all-against-all start), and the
+        matches of both directions go to the orientation together
+        (:func:`sfm.orientation.inputs.from_pair_matches`); 0: never
+    reverse_margin : ... where the chain would find fewer than this many times the common points it
+        needs by snapping the keypoints of ``i+1`` alone (:func:`reverse_pairs`; 0: never)
     final_loss, final_loss_scale : robust loss of the final bundle adjustment (scale in units of
         the observations' standard deviations)
     final_outlier_threshold : observations beyond this many robust standard deviations are removed
@@ -104,6 +120,8 @@ class ReconstructOptions:
     sequence: SequenceOptions = field(
         default_factory=lambda: SequenceOptions(triplet=TripletOptions(two_view_points="all")))
     densify: DensifyOptions = field(default_factory=DensifyOptions)
+    reverse_below: int = 50
+    reverse_margin: float = 2.0
     final_loss: str = "cauchy"
     final_loss_scale: float = 2.0
     final_outlier_threshold: float = 4.0
@@ -113,6 +131,8 @@ class ReconstructOptions:
     def __post_init__(self) -> None:
         at_least("workers", self.workers, 1)
         at_least("neighbours", self.neighbours, 1)
+        at_least("reverse_below", self.reverse_below, 0)
+        at_least("reverse_margin", self.reverse_margin, 0.0)
         at_least("final_outlier_threshold", self.final_outlier_threshold, 0.0)
         check_mode(self.order)
         for name, kind in (("sequence", SequenceOptions), ("densify", DensifyOptions), ("ordering", OrderOptions)):
@@ -175,10 +195,46 @@ _INHERITED_FEATURES: list[ImageFeatures] = []
 
 
 def _match_task(task: tuple) -> PairMatches:
-    f1, f2, cam1, cam2, pair_options, seed = task
+    f1, f2, cam1, cam2, pair_options, seed, *start = task
     if isinstance(f1, int):  # indices into the features inherited from the parent process
         f1, f2 = _INHERITED_FEATURES[f1], _INHERITED_FEATURES[f2]
-    return match_pair(f1, f2, cam1, cam2, pair_options, np.random.default_rng(list(seed)))
+    return match_pair(f1, f2, cam1, cam2, pair_options, np.random.default_rng(list(seed)),
+                      seed=start[0] if start else None)
+
+
+def chain_points(ab: PairMatches, bc: PairMatches, tolerance_px: float) -> int:
+    """The common points a triplet chained through image b finds by snapping: the matches of ``ab``
+    (LSM positions in b) and of ``bc`` (Förstner points of b) whose positions in b are mutual
+    nearest neighbours within ``tolerance_px`` (as :func:`sfm.orientation.triplets.snap_keypoints`)."""
+    if len(ab) == 0 or len(bc) == 0:
+        return 0
+    d, nn = cKDTree(bc.x1).query(ab.x2)
+    _, back = cKDTree(ab.x2).query(bc.x1)
+    return int(np.sum((back[nn] == np.arange(len(ab))) & (d <= max(tolerance_px, 1e-9))))
+
+
+def reverse_pairs(matches: dict[tuple[int, int], PairMatches], n: int, below: int,
+                  triplet: TripletOptions | None = None, margin: float = 2.0) -> list[tuple[int, int]]:
+    """The pairs ``(i, i+1)`` to match the other way round (see ``ReconstructOptions.reverse_below``):
+    those of the triplets ``(i, i+1, i+2)`` whose pair ``(i, i+2)`` has fewer than ``below`` matches
+    while ``(i, i+1)`` is oriented (with at least 5 matches, the seed) and ``(i+1, i+2)`` has matches,
+    and whose chain through ``i+1`` would find fewer than ``margin`` times the common points it needs
+    by snapping alone (:func:`chain_points`; ``triplet.chain_min_points`` where ``(i, i+2)`` failed,
+    else ``triplet.min_common_points``)."""
+    triplet = TripletOptions() if triplet is None else triplet
+    out = []
+    for i in range(n - 2):
+        ab, bc, ac = matches.get((i, i + 1)), matches.get((i + 1, i + 2)), matches.get((i, i + 2))
+        if ab is None or bc is None or len(bc) == 0 or len(ab) < 5 or ab.two_view is None \
+                or ab.two_view.cam2_from_cam1 is None:
+            continue
+        if ac is not None and len(ac) >= below:
+            continue
+        need = triplet.min_common_points if ac is not None and len(ac) else \
+            min(triplet.chain_min_points, triplet.min_common_points)
+        if chain_points(ab, bc, triplet.chain_tolerance_px) < margin * need:
+            out.append((i, i + 1))
+    return out
 
 
 def _inheriting_pool(pool: ProcessPoolExecutor, workers: int, features: list[ImageFeatures]) -> ProcessPoolExecutor | None:
@@ -330,8 +386,18 @@ def reconstruct(images_dir: str | Path, out_dir: str | Path, camera_file: str | 
                                                       "gric": m.two_view.gric if m.two_view else None,
                                                       **({"reason": m.report["reason"]} if "reason" in m.report else {})}
                            for (i, j), m in matches.items()}
+            backward = (reverse_pairs(matches, n, options.reverse_below, options.sequence.triplet, options.reverse_margin)
+                        if options.reverse_below > 0 else [])
+            tasks = [(refs[j], refs[i], cameras[j], cameras[i], options.pairs, (options.seed, j, i),
+                      PairSeed.reversed(matches[(i, j)])) for i, j in backward]
+            t0 = time.perf_counter()
+            reverse = dict(zip(backward, _map(pool, _match_task, tasks, "reverse pairs", options.progress)))
+            st["reverse"] = {f"{names[j]}|{names[i]}": {"matches": len(m), "forward": len(matches[(i, j)]),
+                                                        **({"reason": m.report["reason"]} if "reason" in m.report else {})}
+                             for (i, j), m in reverse.items()}
+            st["seconds_reverse"] = round(time.perf_counter() - t0, 3)
         with _Stage(report, "orientation") as st:
-            sequence_matches = from_pair_matches(matches, cameras)
+            sequence_matches = from_pair_matches(matches, cameras, reverse=reverse)
             sequence = orient_sequence(sequence_matches, options.sequence, pool)
             st.update(sequence.report)
         with _Stage(report, "densify") as st:

@@ -13,7 +13,7 @@ import pytest
 import matching.pairs as pairs_module
 from matching.foerstner import Points
 from matching.image_io import load_image
-from matching.pairs import FeatureOptions, ImageFeatures, PairMatches, PairOptions, match_pair, prepare_image
+from matching.pairs import FeatureOptions, ImageFeatures, PairMatches, PairOptions, PairSeed, match_pair, prepare_image
 from matching.pyramid import level_to_level
 from matching.synthetic_images import apply_transform, make_pair, make_texture, pixel_grid, similarity_transform
 from sfm.geometry.camera import Camera
@@ -231,6 +231,72 @@ def test_fold_matches_satisfy_the_true_epipolar_geometry(fold_pair):
     assert angle_between_deg(tv.cam2_from_cam1.translation, pose.translation) < 1.0
 
 
+# --------------------------------------------------------------------------- a seeded start
+
+
+def test_the_pair_matched_the_other_way_round_from_a_seed(fold_pair):
+    """Seeded by the matches and pose of (1, 2), the pair (2, 1) skips the all-against-all start,
+    matches the Förstner points of image 2, and its pose is the inverse of the true one."""
+    f1, f2, pose = fold_pair
+    forward = match_pair(f1, f2, CAMERA, CAMERA, OPTIONS, np.random.default_rng(1))
+    seed = PairSeed.reversed(forward)
+    back = match_pair(f2, f1, CAMERA, CAMERA, OPTIONS, np.random.default_rng(1), seed=seed)
+    assert back.report["seeded"] and "reason" not in back.report
+    levels = back.report["levels"]
+    assert levels[0]["seeded"] and levels[0]["seed_matches"] == len(forward)
+    assert not any(d.get("correlated") is not None and not d["guided"] for d in levels)  # no all-against-all
+    assert levels[1]["guided"] and levels[1]["again"] and levels[1]["level"] == back.report["start_level"] == 1
+    assert 0.5 * len(forward) <= len(back) <= 2 * len(forward)
+    # image 1 of the reverse pair is image 2: its template centres are Förstner points of f2
+    on_level = [level_to_level(f2.points[lv].xy[back.index1[back.level == lv]], lv, 0) for lv in (0, 1)]
+    np.testing.assert_allclose(np.vstack(on_level), np.vstack([back.x1[back.level == lv] for lv in (0, 1)]),
+                               atol=1e-9)
+    truth = pose.inverse()
+    n1, n2 = CAMERA.cam_from_img(back.x1), CAMERA.cam_from_img(back.x2)
+    d = symmetric_epipolar_distance(essential_from_pose(truth), n1, n2, CAMERA.focal, CAMERA.focal)
+    assert 0.001 < np.median(d) < 0.02 and np.quantile(d, 0.95) < 0.06
+    tv = back.two_view
+    assert rotation_angle_deg(tv.cam2_from_cam1.rotation, truth.rotation) < 0.1
+    assert angle_between_deg(tv.cam2_from_cam1.translation, truth.translation) < 1.0
+    # on level 0 directly (seed_level=0): one guided level
+    low = match_pair(f2, f1, CAMERA, CAMERA, dataclasses.replace(OPTIONS, seed_level=0), np.random.default_rng(1),
+                     seed=seed)
+    assert low.report["start_level"] == 0 and [d["level"] for d in low.report["levels"]] == [0, 0]
+    assert 0.5 * len(forward) <= len(low) <= 2 * len(forward)
+
+
+def test_a_wrong_seed_fails_the_pair_with_a_reason(fold_pair):
+    """A seed whose pose is far from the truth guides the matching to the wrong places: no orientation."""
+    f1, f2, pose = fold_pair
+    forward = match_pair(f1, f2, CAMERA, CAMERA, OPTIONS, np.random.default_rng(1))
+    wrong = Rigid3.from_axis_angle(np.radians([0.0, 0.0, 40.0]), [0.0, 1.0, 0.0]) * pose
+    shifted = forward.x2 + np.array([60.0, -45.0])  # and matches that do not fit the images
+    seed = PairSeed(forward.x1, shifted, wrong)
+    m = match_pair(f1, f2, CAMERA, CAMERA, OPTIONS, np.random.default_rng(1), seed=seed)
+    assert len(m) == 0 and "the seed level 1 matched again" in m.report["reason"]
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "field"),
+    [({"x1": np.zeros((4, 2)), "x2": np.zeros((4, 2))}, "x1, x2"),
+     ({"x1": np.zeros((6, 3))}, "x1"), ({"x2": np.full((6, 2), np.nan)}, "x2"),
+     ({"cam2_from_cam1": Rigid3.identity()}, "cam2_from_cam1"), ({"cam2_from_cam1": np.eye(4)}, "cam2_from_cam1")],
+)
+def test_pair_seeds_are_validated(kwargs, field):
+    args = {"x1": np.zeros((6, 2)), "x2": np.ones((6, 2)), "cam2_from_cam1": Rigid3(np.eye(3), np.array([1.0, 0, 0]))}
+    with pytest.raises(ValueError, match=field):
+        PairSeed(**{**args, **kwargs})
+
+
+def test_a_failed_pair_gives_no_seed(plane_pair):
+    blank = prepare_image(np.full((SIZE, SIZE), 0.4))
+    failed = match_pair(blank, blank, CAMERA, CAMERA, OPTIONS)
+    with pytest.raises(ValueError, match="matches"):
+        PairSeed.reversed(failed)
+    with pytest.raises(ValueError, match="seed"):
+        match_pair(*plane_pair[:2], CAMERA, CAMERA, OPTIONS, seed=(np.zeros((6, 2)), np.zeros((6, 2))))
+
+
 # --------------------------------------------------------------------------- failures, determinism, options
 
 
@@ -299,7 +365,8 @@ def test_descriptors_are_cached(plane_pair):
      ({"start_min_matches": 4}, "start_min_matches"), ({"rematch_start": 0}, "rematch_start"),
      ({"search_below": -1}, "search_below"), ({"search_below_finest": 0.5}, "search_below_finest"),
      ({"search_step": 0.0}, "search_step"),
-     ({"search_min_ccc": 2.0}, "search_min_ccc"), ({"unique_px": -1.0}, "unique_px")],
+     ({"search_min_ccc": 2.0}, "search_min_ccc"), ({"unique_px": -1.0}, "unique_px"),
+     ({"seed_level": -1}, "seed_level"), ({"seed_level": 1.5}, "seed_level")],
 )
 def test_pair_options_are_validated(kwargs, field):
     with pytest.raises(ValueError, match=field):

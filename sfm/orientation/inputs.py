@@ -28,6 +28,10 @@ Keypoint identity from :class:`matching.pairs.PairMatches` (:func:`from_pair_mat
     that observation's LSM covariance (unknown, NaN, for an image-1 observation: the
     bundle adjustment fills it in, see :mod:`sfm.orientation.block`). Two matches of one
     pair that fall on the same keypoint are ambiguous and are dropped by the orientation.
+    A pair ``(i, j)`` may also be given matched the other way round (image ``j`` as image 1,
+    ``reverse``): its Förstner points of ``j`` are keyed like those of every pair ``j`` is image
+    1 of, its LSM positions in ``i`` merge by position, and its correspondences join those of
+    ``(i, j)`` where both of their keypoints are new to that pair.
 
 Synthetic sequences (:func:`sequence_from_scene`)
     Keypoint ``k`` of image ``v`` is the ``k``-th point (by point index) visible in ``v``.
@@ -35,7 +39,7 @@ Synthetic sequences (:func:`sequence_from_scene`)
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Mapping, Sequence
 
 import numpy as np
@@ -285,29 +289,47 @@ def _merge_observations(xy: np.ndarray, key: np.ndarray, tolerance_px: float) ->
     return relabel[inverse].astype(np.int64), first[order].astype(np.int64)
 
 
-def _observations_of_image(v: int, items: list) -> list[tuple[tuple[int, int, int], np.ndarray, np.ndarray, np.ndarray]]:
-    """The observations of image ``v`` in the pairs ``items`` (sorted ``((i, j), PairMatches)``), in merge order.
+def _observations_of_image(v: int, items: list,
+                           reverse_items: list = ()) -> list[tuple[tuple[int, int, int], np.ndarray, np.ndarray, np.ndarray]]:
+    """The observations of image ``v`` in the pairs ``items`` (sorted ``((i, j), PairMatches)``) and
+    the pairs matched the other way round ``reverse_items`` (image ``j`` as image 1), in merge order.
 
     Returns one ``(name, xy (M, 2), cov (M, 2, 2), key (M,))`` per pair and side, ``name``
     ``(i, j, side)``: side 0 (``v`` is image 1: Förstner points keyed by level and index,
-    no covariance) for all such pairs first, then side 1 (``v`` is image 2: LSM positions
-    with their covariances, no key).
+    no covariance) for all such pairs first, then side 2 (``v`` is image 1 of a reverse pair,
+    keyed alike), then side 1 (``v`` is image 2: LSM positions with their covariances, no key),
+    then side 3 (``v`` is image 2 of a reverse pair).
     """
     parts = []
-    for (i, j), pm in items:
-        if i == v:
-            unknown = np.full((len(pm), 2, 2), np.nan)
-            key = np.asarray(pm.level, np.int64) * 2**40 + np.asarray(pm.index1, np.int64)
-            parts.append(((i, j, 0), np.asarray(pm.x1).reshape(-1, 2), unknown, key))
-    for (i, j), pm in items:
-        if j == v:
-            cov = np.asarray(pm.cov2, np.float64).reshape(-1, 2, 2)
-            parts.append(((i, j, 1), np.asarray(pm.x2).reshape(-1, 2), cov, np.full(len(pm), -1, np.int64)))
+    roles = ((items, 0, lambda i, j: i), (reverse_items, 2, lambda i, j: j))
+    for pairs, side, first in roles:
+        for (i, j), pm in pairs:
+            if first(i, j) == v:
+                unknown = np.full((len(pm), 2, 2), np.nan)
+                key = np.asarray(pm.level, np.int64) * 2**40 + np.asarray(pm.index1, np.int64)
+                parts.append(((i, j, side), np.asarray(pm.x1).reshape(-1, 2), unknown, key))
+    roles = ((items, 1, lambda i, j: j), (reverse_items, 3, lambda i, j: i))
+    for pairs, side, second in roles:
+        for (i, j), pm in pairs:
+            if second(i, j) == v:
+                cov = np.asarray(pm.cov2, np.float64).reshape(-1, 2, 2)
+                parts.append(((i, j, side), np.asarray(pm.x2).reshape(-1, 2), cov, np.full(len(pm), -1, np.int64)))
     return parts
 
 
+def _with_reverse(k_i: np.ndarray, k_j: np.ndarray, rk_i: np.ndarray, rk_j: np.ndarray) -> np.ndarray:
+    """(R,) bool: the reverse correspondences ``rk_i -> rk_j`` that add a point to the forward ones
+    ``k_i -> k_j``: each keypoint once among them, and neither keypoint in a forward correspondence
+    (a point matched both ways is kept as the forward pair measured it)."""
+    fresh = ~np.isin(rk_i, k_i) & ~np.isin(rk_j, k_j)
+    _, inv_i, cnt_i = np.unique(rk_i, return_inverse=True, return_counts=True)
+    _, inv_j, cnt_j = np.unique(rk_j, return_inverse=True, return_counts=True)
+    return fresh & (cnt_i[inv_i] == 1) & (cnt_j[inv_j] == 1)
+
+
 def from_pair_matches(matches: Mapping[tuple[int, int], object], cameras: Sequence[Camera],
-                      tolerance_px: float = 0.5) -> SequenceMatches:
+                      tolerance_px: float = 0.5,
+                      reverse: Mapping[tuple[int, int], object] | None = None) -> SequenceMatches:
     """The matches of :func:`matching.pairs.match_pair` as a :class:`SequenceMatches`.
 
     Parameters
@@ -316,6 +338,13 @@ def from_pair_matches(matches: Mapping[tuple[int, int], object], cameras: Sequen
     cameras : the level-0 camera of every image of the sequence
     tolerance_px : observations of one image closer than this are one keypoint, pixels
         (see the module docstring for the whole merge rule)
+    reverse : ``(i, j) -> PairMatches`` of images ``i < j`` matched the other way round (image
+        ``j`` was image 1; e.g. seeded by the pair ``(i, j)`` of ``matches``). Its observations
+        merge into the keypoints like the others (its Förstner points of ``j`` keyed as those of
+        the pairs ``j`` is image 1 of); its correspondences join those of the pair ``(i, j)``
+        where both of their keypoints are new to that pair (the others are points the pair has
+        already matched). A chained triplet rooted at ``j`` (:mod:`sfm.orientation.triplets`) then
+        finds the Förstner points of ``j`` in both of its pairs.
 
     Returns
     -------
@@ -328,15 +357,17 @@ def from_pair_matches(matches: Mapping[tuple[int, int], object], cameras: Sequen
     cameras = tuple(cameras)
     n = len(cameras)
     items = sorted(dict(matches).items())
-    for (i, j), pm in items:
-        if not isinstance(pm, PairMatches):
-            raise ValueError(f"matches: value for {(i, j)!r} is not a PairMatches, got {type(pm).__name__}")
-        if not (0 <= i < j < n):
-            raise ValueError(f"matches: key {(i, j)!r} must be images i < j of the {n} cameras")
+    reverse_items = sorted(dict(reverse or {}).items())
+    for what, entries in (("matches", items), ("reverse", reverse_items)):
+        for (i, j), pm in entries:
+            if not isinstance(pm, PairMatches):
+                raise ValueError(f"{what}: value for {(i, j)!r} is not a PairMatches, got {type(pm).__name__}")
+            if not (0 <= i < j < n):
+                raise ValueError(f"{what}: key {(i, j)!r} must be images i < j of the {n} cameras")
     labels: dict[tuple[int, int, int], np.ndarray] = {}
     keypoints = []
     for v in range(n):
-        parts = _observations_of_image(v, items)
+        parts = _observations_of_image(v, items, reverse_items)
         xy = np.vstack([p[1] for p in parts]) if parts else np.zeros((0, 2))
         cov = np.concatenate([p[2] for p in parts]) if parts else np.zeros((0, 2, 2))
         key = np.concatenate([p[3] for p in parts]) if parts else np.zeros(0, np.int64)
@@ -348,4 +379,30 @@ def from_pair_matches(matches: Mapping[tuple[int, int], object], cameras: Sequen
     pairs = {(i, j): PairCorrespondences(i, j, labels[(i, j, 0)], labels[(i, j, 1)], pm.x1, pm.x2,
                                          pm.cov2 if len(pm) else None, pm.two_view)
              for (i, j), pm in items}
+    for (i, j), rpm in reverse_items:
+        if not len(rpm):
+            continue
+        rk_i, rk_j = labels[(i, j, 3)], labels[(i, j, 2)]
+        pair = pairs.get((i, j))
+        if pair is None or not len(pair):  # the reverse pair alone (its own orientation, inverted)
+            tv = rpm.two_view
+            pairs[(i, j)] = PairCorrespondences(i, j, rk_i, rk_j, rpm.x2, rpm.x1, rpm.cov2, _inverted(tv))
+            continue
+        add = _with_reverse(pair.k_i, pair.k_j, rk_i, rk_j)
+        cov = pair.cov_j if pair.cov_j is not None else np.full((len(pair), 2, 2), np.nan)
+        pairs[(i, j)] = PairCorrespondences(
+            i, j, np.concatenate([pair.k_i, rk_i[add]]), np.concatenate([pair.k_j, rk_j[add]]),
+            np.vstack([pair.x_i, rpm.x2[add]]), np.vstack([pair.x_j, rpm.x1[add]]),
+            np.concatenate([cov, np.asarray(rpm.cov2)[add]]) if pair.cov_j is not None else None, pair.two_view)
     return SequenceMatches(cameras, tuple(keypoints), pairs)
+
+
+def _inverted(tv: TwoViewResult | None) -> TwoViewResult | None:
+    """The two-view result of a pair matched the other way round, for the pair as ``(i, j)``: the
+    inverse pose (unit translation), the transposed essential matrix; None without a pose."""
+    if tv is None or tv.cam2_from_cam1 is None:
+        return None
+    pose = tv.cam2_from_cam1.inverse()
+    essential = None if tv.essential_pose is None else tv.essential_pose.inverse()
+    return replace(tv, cam2_from_cam1=pose, essential_pose=essential, E=None if tv.E is None else tv.E.T,
+                   H=None if tv.H is None else np.linalg.inv(tv.H))

@@ -41,6 +41,10 @@ pairs select their points independently, and under such baselines the LSM positi
 lies up to 1-2 px from the Förstner point of the same corner, so only a few percent of the
 matches share a keypoint of ``b``. Mutual nearest keypoints within ``chain_tolerance_px`` are
 therefore joined (:func:`snap_keypoints`; on the temple ring this doubles the common points).
+Where the pair ``(a, b)`` was also matched the other way round (``b`` as image 1, see
+:func:`sfm.orientation.inputs.from_pair_matches`), its Förstner points of ``b`` are keypoints
+of both pairs (:func:`sfm.reconstruct.reverse_pairs`; on the rings two to three times the
+common points of the snapping alone).
 Where ``(a, c)`` has no pose at all, ``chain_min_points`` common points suffice (they only carry
 the scale of ``b-c``), and the chained triplet (with ``two_view_points="all"`` every triplet)
 keeps the points of its pairs ``(a, b)`` and ``(b, c)`` seen in two images as well: they hold its
