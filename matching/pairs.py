@@ -303,6 +303,12 @@ class PairOptions:
     search_below_finest : the same for ``finest_level``, whose matches are the result; there the
         previous level's inliers are also carried to it by LSM
     search_step : spacing of the positions searched along an epipolar line, pixels
+    search_max_positions : positions one level's line search correlates at most (about a
+        microsecond each on level 0). Beyond it the longest chords are shortened, all to the same
+        half length, until the total fits: their windows are the widest because the coarser
+        matches around them disagree, which is where a search of the whole line finds the least
+        (a false orientation of a pair with repeated structure asked for 17.6 million on level 0,
+        25 s; correct pairs on the reference sets ask for 0.03 to 1.6 million)
     search_min_ccc : smallest CCC of the best position of a search (higher than ``min_ccc``: the
         search sees every position of a line, not only points, and positions of a CCC below 0.7
         rarely pass LSM)
@@ -345,6 +351,7 @@ class PairOptions:
     search_below: int = 100
     search_below_finest: int = 200
     search_step: float = 1.0
+    search_max_positions: int = 2_000_000
     search_min_ccc: float = 0.7
     unique_px: float = 1.0
     lsm: LsmOptions = field(default_factory=lambda: LsmOptions(tolerance=0.01, max_iterations=15))
@@ -388,6 +395,7 @@ class PairOptions:
         _check_int("search_below", self.search_below, 0)
         _check_int("search_below_finest", self.search_below_finest, 0)
         positive("search_step", self.search_step)
+        _check_int("search_max_positions", self.search_max_positions, 1)
         in_range("search_min_ccc", self.search_min_ccc, -1.0, 1.0)
         in_range("unique_px", self.unique_px, 0.0, np.inf)
         _check_type("lsm", self.lsm, LsmOptions)
@@ -663,21 +671,44 @@ def _start_affine(f1: ImageFeatures, f2: ImageFeatures, level: int, m, options: 
                           axis=m.axis)
 
 
+def _chord_cap(half: np.ndarray, step: float, max_positions: int) -> float | None:
+    """The half length (pixels, a multiple of ``step``) to which the chords ``half (N,)`` longer than
+    it are shortened so that the positions every ``step`` pixels, ``2 floor(half / step) + 1`` per
+    chord, number at most ``max_positions`` (the longest such cap; 0 when even that does not fit);
+    None when they fit already."""
+    steps = np.floor(half / step)
+    if (2 * steps + 1).sum() <= max_positions:
+        return None
+    lo, hi = 0, int(steps.max())  # the count at cap m * step grows with m; it fits at lo (or nowhere), not at hi
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        if (2 * np.minimum(steps, mid) + 1).sum() <= max_positions:
+            lo = mid
+        else:
+            hi = mid
+    return float(lo * step)
+
+
 def _line_positions(predicted: np.ndarray, lines: np.ndarray, radius: np.ndarray,
-                    step: float) -> tuple[np.ndarray, np.ndarray]:
+                    step: float, max_positions: int | None = None) -> tuple[np.ndarray, np.ndarray, float | None]:
     """Positions every ``step`` pixels along the (normalized) lines ``lines[i]`` within ``radius[i]``
-    of ``predicted[i]`` (centred on its foot on the line): owner (M,) and positions (M, 2)."""
+    of ``predicted[i]`` (centred on its foot on the line), at most ``max_positions`` of them (the
+    longest chords shortened, :func:`_chord_cap`): owner (M,), positions (M, 2) and the half length
+    the chords were capped to (None: not capped)."""
     n = lines[:, :2]
     dist = np.einsum("nk,nk->n", n, predicted) + lines[:, 2]
     foot = predicted - dist[:, None] * n
     direction = np.stack([-n[:, 1], n[:, 0]], axis=1)
     half = np.sqrt(np.maximum(radius**2 - dist**2, 0.0))  # half chord of the window on the line
+    cap = _chord_cap(half, step, max_positions) if max_positions is not None and len(half) else None
+    if cap is not None:
+        half = np.minimum(half, cap)
     top = int(np.floor(half.max() / step)) if len(half) else 0
     t = np.arange(-top, top + 1) * step
     inside = np.abs(t)[None, :] <= half[:, None]
     owner = np.nonzero(inside)[0]
     pos = foot[owner] + t[np.nonzero(inside)[1], None] * direction[owner]
-    return owner, pos
+    return owner, pos, cap
 
 
 def _search_level(f1: ImageFeatures, f2: ImageFeatures, level: int, candidates: np.ndarray,
@@ -691,7 +722,11 @@ def _search_level(f1: ImageFeatures, f2: ImageFeatures, level: int, candidates: 
     if len(candidates) == 0:
         return _empty_level(level), info
     nl = lines[candidates] / np.linalg.norm(lines[candidates, :2], axis=1, keepdims=True)
-    owner, pos = _line_positions(predicted[candidates], nl, radius[candidates], options.search_step)
+    owner, pos, cap = _line_positions(predicted[candidates], nl, radius[candidates], options.search_step,
+                                      options.search_max_positions)
+    info["positions"] = int(len(owner))
+    if cap is not None:
+        info["chords_capped_px"] = round(cap, 1)
     if c2.has_distortion:  # the lines are straight in undistorted pixels: back to the image's pixels
         pos = c2.img_from_normalized(c2.undistorted().cam_from_img(pos))
     d1, v1 = f1.descriptors(level, options.patch_size, "axis")

@@ -216,6 +216,60 @@ def test_search_along_the_epipolar_lines_gives_precise_matches(fold_pair):
     np.testing.assert_allclose(level_to_level(f1.points[1].xy[m.index1[carried]], 1, 0), m.x1[carried], atol=1e-9)
 
 
+def test_line_search_budget_shortens_only_the_longest_chords():
+    """``_line_positions`` under ``max_positions``: the chords beyond a common half length are cut to
+    it, the others keep every position, and the total is the largest that fits."""
+    rng = np.random.default_rng(7)
+    n = 300
+    predicted = rng.uniform(0, 1000, (n, 2))
+    angle = rng.uniform(0, np.pi, n)
+    normal = np.stack([np.cos(angle), np.sin(angle)], axis=1)
+    lines = np.column_stack([normal, -np.einsum("nk,nk->n", normal, predicted) + rng.uniform(-3, 3, n)])
+    radius = np.where(np.arange(n) < 20, rng.uniform(500, 2000, n), rng.uniform(5, 40, n))  # 20 wide windows
+    owner, pos, cap = pairs_module._line_positions(predicted, lines, radius, 1.0)
+    assert cap is None
+    full = np.bincount(owner, minlength=n)
+    budget = len(owner) // 3
+    owner_b, pos_b, cap_b = pairs_module._line_positions(predicted, lines, radius, 1.0, budget)
+    counts = np.bincount(owner_b, minlength=n)
+    assert cap_b is not None and float(cap_b).is_integer()
+    assert budget - 2 * n < len(owner_b) <= budget  # one more step each way on every capped chord would not fit
+    capped = full > 2 * cap_b + 1
+    assert 1 <= capped.sum() <= 20  # only (some of) the wide windows are cut ...
+    np.testing.assert_array_equal(counts[capped], 2 * cap_b + 1)  # ... all to the same length
+    np.testing.assert_array_equal(counts[~capped], full[~capped])  # the others keep every position
+    # the kept positions of a capped chord are the central ones of the full chord, on its line
+    k = int(np.flatnonzero(capped)[0])
+    d_line = np.abs(pos_b[owner_b == k] @ lines[k, :2] + lines[k, 2])
+    assert d_line.max() < 1e-9
+    foot = predicted[k] - (predicted[k] @ lines[k, :2] + lines[k, 2]) * lines[k, :2]
+    assert np.abs(np.linalg.norm(pos_b[owner_b == k] - foot, axis=1)).max() <= cap_b + 1e-9
+    # a budget above the total changes nothing
+    owner_c, pos_c, cap_c = pairs_module._line_positions(predicted, lines, radius, 1.0, len(owner))
+    assert cap_c is None
+    np.testing.assert_array_equal(owner_c, owner)
+    np.testing.assert_allclose(pos_c, pos)
+
+
+def test_search_budget_is_recorded_and_keeps_the_matches_precise(fold_pair):
+    """A line search over its ``search_max_positions`` is shortened and says so in the report; the
+    matches it still finds are as precise."""
+    f1, f2, pose = fold_pair
+    always = dataclasses.replace(OPTIONS, search_below=10**6, search_below_finest=10**6)
+    full = match_pair(f1, f2, CAMERA, CAMERA, always, np.random.default_rng(1))
+    wanted = full.report["levels"][-1]["search"]["positions"]
+    assert "chords_capped_px" not in full.report["levels"][-1]["search"]
+    small = dataclasses.replace(always, search_max_positions=wanted // 4)
+    m = match_pair(f1, f2, CAMERA, CAMERA, small, np.random.default_rng(1))
+    search = m.report["levels"][-1]["search"]
+    assert wanted // 4 - 2 * search["searched"] < search["positions"] <= wanted // 4
+    assert search["chords_capped_px"] >= 0
+    assert 0.5 * len(full) <= len(m) <= len(full)
+    n1, n2 = CAMERA.cam_from_img(m.x1), CAMERA.cam_from_img(m.x2)
+    d = symmetric_epipolar_distance(essential_from_pose(pose), n1, n2, CAMERA.focal, CAMERA.focal)
+    assert np.median(d) < 0.02 and np.quantile(d, 0.95) < 0.06
+
+
 def test_fold_matches_satisfy_the_true_epipolar_geometry(fold_pair):
     f1, f2, pose = fold_pair
     m = match_pair(f1, f2, CAMERA, CAMERA, OPTIONS, np.random.default_rng(1))
@@ -364,7 +418,7 @@ def test_descriptors_are_cached(plane_pair):
      ({"window_per_point": "yes"}, "window_per_point"), ({"start_lsm": None}, "start_lsm"),
      ({"start_min_matches": 4}, "start_min_matches"), ({"rematch_start": 0}, "rematch_start"),
      ({"search_below": -1}, "search_below"), ({"search_below_finest": 0.5}, "search_below_finest"),
-     ({"search_step": 0.0}, "search_step"),
+     ({"search_step": 0.0}, "search_step"), ({"search_max_positions": 0}, "search_max_positions"),
      ({"search_min_ccc": 2.0}, "search_min_ccc"), ({"unique_px": -1.0}, "unique_px"),
      ({"seed_level": -1}, "seed_level"), ({"seed_level": 1.5}, "seed_level")],
 )
