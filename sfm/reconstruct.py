@@ -384,6 +384,7 @@ def reconstruct(images_dir: str | Path, out_dir: str | Path, camera_file: str | 
             matches: dict[tuple[int, int], PairMatches] = dict(zip(pairs, results))
             st["pairs"] = {f"{names[i]}|{names[j]}": {"matches": len(m), "decision": m.two_view.decision if m.two_view else None,
                                                       "gric": m.two_view.gric if m.two_view else None,
+                                                      "seconds": m.report.get("seconds"),
                                                       **({"reason": m.report["reason"]} if "reason" in m.report else {})}
                            for (i, j), m in matches.items()}
             backward = (reverse_pairs(matches, n, options.reverse_below, options.sequence.triplet, options.reverse_margin)
@@ -393,6 +394,7 @@ def reconstruct(images_dir: str | Path, out_dir: str | Path, camera_file: str | 
             t0 = time.perf_counter()
             reverse = dict(zip(backward, _map(pool, _match_task, tasks, "reverse pairs", options.progress)))
             st["reverse"] = {f"{names[j]}|{names[i]}": {"matches": len(m), "forward": len(matches[(i, j)]),
+                                                        "seconds": m.report.get("seconds"),
                                                         **({"reason": m.report["reason"]} if "reason" in m.report else {})}
                              for (i, j), m in reverse.items()}
             st["seconds_reverse"] = round(time.perf_counter() - t0, 3)

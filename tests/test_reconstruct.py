@@ -47,6 +47,9 @@ def test_sample_is_reconstructed_accurately(four_image_run):
     assert 0.01 < model["sigma0"] < 1.0 and report["not_oriented"] == {}
     assert set(report["stages"]) >= {"load", "features", "pairs", "orientation", "densify", "final_adjustment",
                                      "outputs"}
+    pair_seconds = [p["seconds"] for p in report["stages"]["pairs"]["pairs"].values()]
+    assert len(pair_seconds) == 5 and 0.0 < min(pair_seconds)  # 3 pairs (i, i + 1), 2 pairs (i, i + 2)
+    assert sum(pair_seconds) < 3.0 * report["stages"]["pairs"]["seconds"]  # per pair, not cumulative
     # points seen in two images are kept as well: the triplets keep their pairs' two-view points
     # (TripletOptions.two_view_points="all"), the densification those of the pairs (i, i + 2)
     dense = report["stages"]["densify"]["models"][0]
