@@ -57,7 +57,6 @@ from pathlib import Path
 from typing import Callable, Iterable, Sequence
 
 import numpy as np
-from scipy.spatial import cKDTree
 from tqdm import tqdm
 
 from matching.image_io import Image, ImageError, load_image
@@ -71,6 +70,7 @@ from sfm.orientation import Block, SequenceOptions, TripletOptions, from_pair_ma
 from sfm.orientation.block import block_problem
 from sfm.orientation.densify import DensifyOptions, densify_block
 from sfm.orientation.ordering import OrderOptions, check_mode, choose_order, ring_pairs
+from sfm.orientation.triplets import mutual_nearest
 from sfm.outputs import point_colors, write_colmap_model, write_ply, write_report
 from sfm.validation import at_least
 
@@ -206,11 +206,7 @@ def chain_points(ab: PairMatches, bc: PairMatches, tolerance_px: float) -> int:
     """The common points a triplet chained through image b finds by snapping: the matches of ``ab``
     (LSM positions in b) and of ``bc`` (Förstner points of b) whose positions in b are mutual
     nearest neighbours within ``tolerance_px`` (as :func:`sfm.orientation.triplets.snap_keypoints`)."""
-    if len(ab) == 0 or len(bc) == 0:
-        return 0
-    d, nn = cKDTree(bc.x1).query(ab.x2)
-    _, back = cKDTree(ab.x2).query(bc.x1)
-    return int(np.sum((back[nn] == np.arange(len(ab))) & (d <= max(tolerance_px, 1e-9))))
+    return len(mutual_nearest(np.asarray(ab.x2).reshape(-1, 2), np.asarray(bc.x1).reshape(-1, 2), tolerance_px)[0])
 
 
 def reverse_pairs(matches: dict[tuple[int, int], PairMatches], n: int, below: int,

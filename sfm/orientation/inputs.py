@@ -344,7 +344,11 @@ def from_pair_matches(matches: Mapping[tuple[int, int], object], cameras: Sequen
         the pairs ``j`` is image 1 of); its correspondences join those of the pair ``(i, j)``
         where both of their keypoints are new to that pair (the others are points the pair has
         already matched). A chained triplet rooted at ``j`` (:mod:`sfm.orientation.triplets`) then
-        finds the Förstner points of ``j`` in both of its pairs.
+        finds the Förstner points of ``j`` in both of its pairs. The LSM covariance of such a
+        correspondence was measured in image ``i`` (its LSM position there); it stands as the
+        ``cov_j`` of the Förstner point of ``j``, the covariance of the match's displacement in
+        the other image's pixels (the frames differ by the local affine map, close to the
+        identity between neighbouring views).
 
     Returns
     -------

@@ -543,6 +543,19 @@ def orient_triplet(triplet: TripletInput, options: TripletOptions | None = None,
     return _failed(triplet.images, reasons[0], report, t0, float("nan") if model is None else model.baseline_ratio)
 
 
+def mutual_nearest(p: np.ndarray, q: np.ndarray, tolerance_px: float) -> tuple[np.ndarray, np.ndarray]:
+    """Pairs of pixels ``p (M, 2)``, ``q (F, 2)`` (finite) that are each other's nearest neighbour and
+    at most ``tolerance_px`` apart: indices into ``p`` and into ``q`` (one to one; none when either is
+    empty or the tolerance is not positive)."""
+    none = np.zeros(0, np.intp)
+    if tolerance_px <= 0 or len(p) == 0 or len(q) == 0:
+        return none, none.copy()
+    d_p, nn_p = cKDTree(q).query(p)  # p -> nearest q
+    _, nn_q = cKDTree(p).query(q)  # q -> nearest p
+    ip = np.flatnonzero((nn_q[nn_p] == np.arange(len(p))) & (d_p <= tolerance_px))
+    return ip, nn_p[ip]
+
+
 def snap_keypoints(moving: np.ndarray, fixed: np.ndarray, xy: np.ndarray,
                    tolerance_px: float) -> tuple[np.ndarray, int]:
     """Keypoints ``moving (M,)`` of one image replaced by keypoints of ``fixed (F,)`` of the same image
@@ -550,19 +563,13 @@ def snap_keypoints(moving: np.ndarray, fixed: np.ndarray, xy: np.ndarray,
     ``tolerance_px``; one to one. Returns the new ids (M,) and how many changed."""
     moving = np.asarray(moving, np.int64)
     fixed = np.unique(np.asarray(fixed, np.int64))
-    if tolerance_px <= 0 or len(moving) == 0 or len(fixed) == 0:
+    if len(moving) == 0 or len(fixed) == 0:
         return moving.copy(), 0
     pm, pf = xy[moving], xy[fixed]
-    ok_m, ok_f = np.isfinite(pm).all(axis=1), np.isfinite(pf).all(axis=1)
-    if not ok_m.any() or not ok_f.any():
-        return moving.copy(), 0
-    fi = np.flatnonzero(ok_f)
-    mi = np.flatnonzero(ok_m)
-    d_m, nn_m = cKDTree(pf[fi]).query(pm[mi])  # moving -> nearest fixed
-    _, nn_f = cKDTree(pm[mi]).query(pf[fi])  # fixed -> nearest moving
-    mutual = (nn_f[nn_m] == np.arange(len(mi))) & (d_m <= tolerance_px)
+    mi, fi = np.flatnonzero(np.isfinite(pm).all(axis=1)), np.flatnonzero(np.isfinite(pf).all(axis=1))
+    im, jf = mutual_nearest(pm[mi], pf[fi], tolerance_px)
     out = moving.copy()
-    out[mi[mutual]] = fixed[fi[nn_m[mutual]]]
+    out[mi[im]] = fixed[fi[jf]]
     return out, int((out != moving).sum())
 
 
