@@ -217,6 +217,32 @@ def initial_affine(orientation1: np.ndarray, orientation2: np.ndarray, flipped: 
 # --------------------------------------------------------------------------- selection
 
 
+def local_affine(x1: np.ndarray, x2: np.ndarray, k: int, min_spread_px: float = 0.0) -> np.ndarray:
+    """(M, 2, 2) least-squares affine maps ``x2 - mean = A (x1 - mean)`` of each match's ``k`` nearest matches.
+
+    The identity where there are fewer than 3 matches, the neighbourhood is degenerate, or its
+    spread (the square root of the smallest eigenvalue of its scatter over ``k``) is not above
+    ``min_spread_px`` pixels.
+    """
+    m = len(x1)
+    A = np.tile(np.eye(2), (m, 1, 1))
+    if m < 3:
+        return A
+    k = min(k, m)
+    _, nn = cKDTree(x1).query(x1, k=k)
+    d1 = x1[nn] - x1[nn].mean(axis=1, keepdims=True)
+    d2 = x2[nn] - x2[nn].mean(axis=1, keepdims=True)
+    S11 = np.einsum("nki,nkj->nij", d1, d1)
+    S21 = np.einsum("nki,nkj->nij", d2, d1)
+    det = S11[:, 0, 0] * S11[:, 1, 1] - S11[:, 0, 1] ** 2
+    tr = S11[:, 0, 0] + S11[:, 1, 1]
+    good = det > 1e-6 * np.maximum(tr, 1e-300) ** 2
+    if min_spread_px > 0:
+        good &= np.linalg.eigvalsh(S11)[:, 0] / k > min_spread_px**2
+    A[good] = S21[good] @ np.linalg.inv(S11[good])
+    return A
+
+
 def _as_descriptors(name: str, d) -> np.ndarray:
     arr = np.asarray(d, dtype=np.float64)
     if arr.ndim != 2:

@@ -95,8 +95,8 @@ from numbers import Integral
 import numpy as np
 from scipy.spatial import cKDTree
 
-from matching.correlation import (extract_patches, initial_affine, match_all, match_guided, match_positions,
-                                  normalize_patches)
+from matching.correlation import (extract_patches, initial_affine, local_affine, match_all, match_guided,
+                                  match_positions, normalize_patches)
 from matching.foerstner import FoerstnerOptions, Points, detect_pyramid
 from matching.image_io import Image
 from matching.lsm import LsmOptions, LsmResult, least_squares_match
@@ -987,26 +987,15 @@ def _start(f1: ImageFeatures, f2: ImageFeatures, start: int, cams1: list[Camera]
 
 def _local_affines(x1: np.ndarray, x2: np.ndarray, k: int = 8) -> np.ndarray:
     """(M, 2, 2) affine parts of the map ``x1 -> x2`` of matches ``(M, 2)``, each fitted by least
-    squares to its ``k`` nearest matches in image 1 (itself included); the identity where they are
-    fewer than 4, nearly collinear (spread below 1 px) or give a degenerate map (determinant
-    outside [1/4, 4] or negative)."""
-    m = len(x1)
-    A = np.broadcast_to(np.eye(2), (m, 2, 2)).copy()
-    k = min(k, m)
-    if k < 4:
-        return A
-    _, nn = cKDTree(x1).query(x1, k=k)
-    d1 = x1[nn] - x1[nn].mean(axis=1, keepdims=True)  # (M, k, 2)
-    d2 = x2[nn] - x2[nn].mean(axis=1, keepdims=True)
-    N = np.einsum("mki,mkj->mij", d1, d1)
-    ok = np.linalg.eigvalsh(N)[:, 0] / k > 1.0
-    if ok.any():
-        At = np.linalg.solve(N[ok], np.einsum("mki,mkj->mij", d1[ok], d2[ok]))  # d2 = d1 A^T
-        fit = np.swapaxes(At, 1, 2)
-        det = np.linalg.det(fit)
-        good = (det > 0.25) & (det < 4.0)
-        idx = np.flatnonzero(ok)[good]
-        A[idx] = fit[good]
+    squares to its ``k`` nearest matches in image 1 (itself included,
+    :func:`matching.correlation.local_affine`); the identity where they are fewer than 4, nearly
+    collinear (spread below 1 px) or give a degenerate map (determinant outside [1/4, 4] or
+    negative)."""
+    if min(k, len(x1)) < 4:
+        return np.broadcast_to(np.eye(2), (len(x1), 2, 2)).copy()
+    A = local_affine(x1, x2, k, min_spread_px=1.0)
+    det = np.linalg.det(A)
+    A[(det <= 0.25) | (det >= 4.0)] = np.eye(2)
     return A
 
 

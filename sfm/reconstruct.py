@@ -202,6 +202,12 @@ def _match_task(task: tuple) -> PairMatches:
                       seed=start[0] if start else None)
 
 
+def _pair_entry(m: PairMatches, **extra) -> dict:
+    """A pair's line in the report: its matches, ``extra``, its seconds and why it failed (if it did)."""
+    return {"matches": len(m), **extra, "seconds": m.report.get("seconds"),
+            **({"reason": m.report["reason"]} if "reason" in m.report else {})}
+
+
 def chain_points(ab: PairMatches, bc: PairMatches, tolerance_px: float) -> int:
     """The common points a triplet chained through image b finds by snapping: the matches of ``ab``
     (LSM positions in b) and of ``bc`` (Förstner points of b) whose positions in b are mutual
@@ -367,7 +373,8 @@ def reconstruct(images_dir: str | Path, out_dir: str | Path, camera_file: str | 
         n = len(images)
         pairs = [(i, j) for i in range(n) for j in range(i + 1, min(i + options.neighbours, n - 1) + 1)]
         if ordering.ring:
-            pairs += [p for p in ring_pairs(n, options.neighbours) if p not in set(pairs)]
+            listed = set(pairs)
+            pairs += [p for p in ring_pairs(n, options.neighbours) if p not in listed]
 
         refs: Sequence = features
         if own_pool:
@@ -378,10 +385,8 @@ def reconstruct(images_dir: str | Path, out_dir: str | Path, camera_file: str | 
             tasks = [(refs[i], refs[j], cameras[i], cameras[j], options.pairs, (options.seed, i, j)) for i, j in pairs]
             results = _map(pool, _match_task, tasks, "pairs", options.progress)
             matches: dict[tuple[int, int], PairMatches] = dict(zip(pairs, results))
-            st["pairs"] = {f"{names[i]}|{names[j]}": {"matches": len(m), "decision": m.two_view.decision if m.two_view else None,
-                                                      "gric": m.two_view.gric if m.two_view else None,
-                                                      "seconds": m.report.get("seconds"),
-                                                      **({"reason": m.report["reason"]} if "reason" in m.report else {})}
+            st["pairs"] = {f"{names[i]}|{names[j]}": _pair_entry(m, decision=m.two_view.decision if m.two_view else None,
+                                                                 gric=m.two_view.gric if m.two_view else None)
                            for (i, j), m in matches.items()}
             backward = (reverse_pairs(matches, n, options.reverse_below, options.sequence.triplet, options.reverse_margin)
                         if options.reverse_below > 0 else [])
@@ -389,9 +394,7 @@ def reconstruct(images_dir: str | Path, out_dir: str | Path, camera_file: str | 
                       PairSeed.reversed(matches[(i, j)])) for i, j in backward]
             t0 = time.perf_counter()
             reverse = dict(zip(backward, _map(pool, _match_task, tasks, "reverse pairs", options.progress)))
-            st["reverse"] = {f"{names[j]}|{names[i]}": {"matches": len(m), "forward": len(matches[(i, j)]),
-                                                        "seconds": m.report.get("seconds"),
-                                                        **({"reason": m.report["reason"]} if "reason" in m.report else {})}
+            st["reverse"] = {f"{names[j]}|{names[i]}": _pair_entry(m, forward=len(matches[(i, j)]))
                              for (i, j), m in reverse.items()}
             st["seconds_reverse"] = round(time.perf_counter() - t0, 3)
         with _Stage(report, "orientation") as st:

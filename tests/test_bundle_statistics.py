@@ -55,6 +55,27 @@ def pose_errors(result, truth: BundleProblem) -> np.ndarray:
     return np.hstack([dw, est.translations() - truth.translations()])
 
 
+def outlier_problem(seed: int, noise_px: float):
+    """A sequence with 20 % outlying observations: scene, problem, outlier mask (per observation) and
+    a perturbed start (images 0 and 1 kept)."""
+    scene = make_scene(SceneOptions(n_cameras=8, n_points=400, layout="sequence", noise_px=noise_px, outlier_fraction=0.2),
+                       seed)
+    problem = problem_from_scene(scene)
+    is_out = scene.outlier[problem.point_index, problem.image_index]
+    start = perturb_problem(problem, np.random.default_rng(seed), rotation_deg=0.2, center_sigma=0.02, point_sigma=0.02,
+                            keep_images=[0, 1])
+    return scene, problem, is_out, start
+
+
+def normalized_pose_errors(scene, problem: BundleProblem, reference, *results, free=None) -> list[np.ndarray]:
+    """The pose errors of ``results`` against the scene's truth, over the standard deviations of
+    ``reference``'s pose covariances, for its free poses (or those of ``free``)."""
+    truth = problem.with_state(poses=scene.cams_from_world, points=scene.points3D)
+    std = np.sqrt(np.diagonal(reference.covariance.poses, axis1=1, axis2=2))
+    free = ~reference.pose_fixed if free is None else free
+    return [pose_errors(r, truth)[free] / std[free] for r in results]
+
+
 @pytest.mark.parametrize("sigma", [0.3, 1.0, 3.0])
 @pytest.mark.parametrize("seed", range(3))
 def test_sigma0_matches_the_injected_noise(sigma, seed):
@@ -116,11 +137,8 @@ def test_predicted_covariances_are_calibrated():
 
 @pytest.mark.parametrize("seed", range(3))
 def test_outliers_are_removed_and_the_poses_reach_the_outlier_free_accuracy(seed):
-    scene = make_scene(SceneOptions(n_cameras=8, n_points=400, layout="sequence", noise_px=0.5, outlier_fraction=0.2), seed)
-    problem = problem_from_scene(scene)
-    is_out = scene.outlier[problem.point_index, problem.image_index]
+    scene, problem, is_out, start = outlier_problem(seed, 0.5)
     assert is_out.mean() == pytest.approx(0.2, abs=1e-3)
-    start = perturb_problem(problem, np.random.default_rng(seed), rotation_deg=0.2, center_sigma=0.02, point_sigma=0.02, keep_images=[0, 1])
     options = BundleOptions(loss="cauchy", loss_scale=1.0, outlier_threshold=4.0, compute_covariance=True)
     result = bundle_adjust(start, options)
     assert result.success and result.rounds >= 2
@@ -135,11 +153,7 @@ def test_outliers_are_removed_and_the_poses_reach_the_outlier_free_accuracy(seed
     clean = clean.subset(n_obs[clean.point_index] >= 2)
     n_obs = np.bincount(clean.point_index, minlength=clean.n_points)
     oracle = bundle_adjust(clean, BundleOptions(fixed_points=tuple(np.flatnonzero(n_obs < 2)), compute_covariance=True))
-    truth = problem.with_state(poses=scene.cams_from_world, points=scene.points3D)
-    std = np.sqrt(np.diagonal(oracle.covariance.poses, axis1=1, axis2=2))
-    free = ~result.pose_fixed
-    robust_err = pose_errors(result, truth)[free] / std[free]
-    oracle_err = pose_errors(oracle, truth)[free] / std[free]
+    robust_err, oracle_err = normalized_pose_errors(scene, problem, oracle, result, oracle, free=~result.pose_fixed)
     # the errors are those expected of the outlier-free problem (normalized RMS about 1) ...
     assert 0.5 < np.sqrt(np.mean(robust_err**2)) < 1.5
     assert np.abs(robust_err).max() < 4.5
@@ -160,10 +174,7 @@ def test_outlier_test_keeps_every_observation_of_a_clean_problem():
 
 @pytest.mark.parametrize("seed", range(2))
 def test_outliers_in_noise_free_data_are_removed_and_the_poses_come_back_exactly(seed):
-    scene = make_scene(SceneOptions(n_cameras=8, n_points=400, layout="sequence", noise_px=0.0, outlier_fraction=0.2), seed)
-    problem = problem_from_scene(scene)
-    is_out = scene.outlier[problem.point_index, problem.image_index]
-    start = perturb_problem(problem, np.random.default_rng(seed), rotation_deg=0.2, center_sigma=0.02, point_sigma=0.02, keep_images=[0, 1])
+    scene, problem, is_out, start = outlier_problem(seed, 0.0)
     result = bundle_adjust(start, BundleOptions(loss="cauchy", loss_scale=1.0, outlier_threshold=4.0, function_tolerance=1e-14))
     assert (~result.inlier & is_out).sum() == is_out.sum()
     # inliers are lost with their point when its other observations are outliers (2-view points)
@@ -179,10 +190,7 @@ def test_outliers_in_noise_free_data_are_removed_and_the_poses_come_back_exactly
 def test_loose_robust_rounds_remove_the_same_outliers_and_reach_the_same_estimate(seed):
     """``robust_function_tolerance`` loosens only the rounds that decide the outliers: the last
     round of least squares on the kept observations gives the same estimate with fewer solves."""
-    scene = make_scene(SceneOptions(n_cameras=8, n_points=400, layout="sequence", noise_px=0.5, outlier_fraction=0.2), seed)
-    problem = problem_from_scene(scene)
-    is_out = scene.outlier[problem.point_index, problem.image_index]
-    start = perturb_problem(problem, np.random.default_rng(seed), rotation_deg=0.2, center_sigma=0.02, point_sigma=0.02, keep_images=[0, 1])
+    scene, problem, is_out, start = outlier_problem(seed, 0.5)
     options = BundleOptions(loss="cauchy", loss_scale=1.0, outlier_threshold=4.0, compute_covariance=True)
     strict = bundle_adjust(start, options)
     loose = bundle_adjust(start, replace(options, robust_function_tolerance=1e-4))
@@ -192,11 +200,7 @@ def test_loose_robust_rounds_remove_the_same_outliers_and_reach_the_same_estimat
     assert (~loose.inlier & is_out).sum() >= 0.98 * is_out.sum()
     assert (~loose.inlier & ~is_out).sum() <= 0.01 * (~is_out).sum()
     assert loose.sigma0 == pytest.approx(strict.sigma0, rel=0.01) and loose.sigma0 == pytest.approx(0.5, rel=0.1)
-    truth = problem.with_state(poses=scene.cams_from_world, points=scene.points3D)
-    std = np.sqrt(np.diagonal(strict.covariance.poses, axis1=1, axis2=2))
-    free = ~strict.pose_fixed
-    strict_err = pose_errors(strict, truth)[free] / std[free]
-    loose_err = pose_errors(loose, truth)[free] / std[free]
+    strict_err, loose_err = normalized_pose_errors(scene, problem, strict, strict, loose)
     assert 0.5 < np.sqrt(np.mean(loose_err**2)) < 1.5
     assert np.abs(loose_err - strict_err).max() < 0.1  # a tenth of a standard deviation
 
@@ -205,11 +209,9 @@ def test_an_outlier_point_running_off_to_infinity_is_removed():
     """Two outlying observations of a two-view point: the point runs off towards infinity, where
     its linearization "explains" any residual; it is judged by its residual and dropped, and the
     estimate is not pulled (seed 2 of the scene above, whose point 97 is such a point)."""
-    scene = make_scene(SceneOptions(n_cameras=8, n_points=400, layout="sequence", noise_px=0.5, outlier_fraction=0.2), 2)
-    problem = problem_from_scene(scene)
+    scene, problem, _, start = outlier_problem(2, 0.5)
     obs = np.flatnonzero(problem.point_index == 97)
     assert len(obs) == 2 and scene.outlier[97, problem.image_index[obs]].all()
-    start = perturb_problem(problem, np.random.default_rng(2), rotation_deg=0.2, center_sigma=0.02, point_sigma=0.02, keep_images=[0, 1])
     for tolerance in (None, 1e-4):
         result = bundle_adjust(start, BundleOptions(loss="cauchy", loss_scale=1.0, outlier_threshold=4.0,
                                                     robust_function_tolerance=tolerance))

@@ -46,8 +46,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
-from scipy.spatial import cKDTree
 
+from matching.correlation import local_affine
 from sfm.orientation.block import Block, make_block
 from sfm.orientation.inputs import SequenceMatches
 from sfm.orientation.tracks import node_keys, one_to_one
@@ -223,28 +223,6 @@ class Edges:
     x_b: np.ndarray
     cov_b: np.ndarray
     A: np.ndarray
-
-
-def local_affine(x1: np.ndarray, x2: np.ndarray, k: int) -> np.ndarray:
-    """(M, 2, 2) least-squares affine maps ``x2 - mean = A (x1 - mean)`` of each match's ``k`` nearest matches.
-
-    The identity where there are fewer than 3 matches or the neighbourhood is degenerate.
-    """
-    m = len(x1)
-    A = np.tile(np.eye(2), (m, 1, 1))
-    if m < 3:
-        return A
-    k = min(k, m)
-    _, nn = cKDTree(x1).query(x1, k=k)
-    d1 = x1[nn] - x1[nn].mean(axis=1, keepdims=True)
-    d2 = x2[nn] - x2[nn].mean(axis=1, keepdims=True)
-    S11 = np.einsum("nki,nkj->nij", d1, d1)
-    S21 = np.einsum("nki,nkj->nij", d2, d1)
-    det = S11[:, 0, 0] * S11[:, 1, 1] - S11[:, 0, 1] ** 2
-    tr = S11[:, 0, 0] + S11[:, 1, 1]
-    good = det > 1e-6 * np.maximum(tr, 1e-300) ** 2
-    A[good] = S21[good] @ np.linalg.inv(S11[good])
-    return A
 
 
 def block_edges(block: Block, matches: SequenceMatches, affine_neighbours: int = 8) -> tuple[Edges, dict]:

@@ -61,7 +61,7 @@ from typing import Sequence
 
 import numpy as np
 
-from matching.correlation import extract_patches, match_all, normalize_patches
+from matching.correlation import match_all
 from matching.pairs import ImageFeatures
 from sfm.estimators.ransac import RansacOptions, ransac
 from sfm.estimators.relative_pose import EssentialEstimator
@@ -174,10 +174,9 @@ def overlap_features(features: ImageFeatures, camera: Camera, level: int, option
     if k == 0:  # no points (a blank image): nothing to match
         empty = np.zeros((0, options.patch_size**2))
         return OverlapFeatures(xy, empty, empty.copy(), np.zeros(0, bool), camera.scaled(0.5**level))
-    image = features.pyramid[level]
-    oriented, v1 = normalize_patches(*extract_patches(image, xy, pts.orientation[:k], options.patch_size))
-    axis, v2 = normalize_patches(*extract_patches(image, xy, None, options.patch_size))
-    return OverlapFeatures(xy, oriented, axis, v1 & v2, camera.scaled(0.5**level))
+    oriented, v1 = features.descriptors(level, options.patch_size, "oriented")  # cached: the pairs reuse them
+    axis, v2 = features.descriptors(level, options.patch_size, "axis")
+    return OverlapFeatures(xy, oriented[:k], axis[:k], (v1 & v2)[:k], camera.scaled(0.5**level))
 
 
 @dataclass(frozen=True)
