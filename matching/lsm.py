@@ -285,14 +285,16 @@ class _Taps:
     ty: np.ndarray
     wx: np.ndarray
     wy: np.ndarray
-    dwx: np.ndarray
-    dwy: np.ndarray
+    dwx: np.ndarray | None
+    dwy: np.ndarray | None
 
-    def rows(self, keep: np.ndarray, n: int) -> _Taps:
-        """The taps of the matches ``keep`` (boolean over K matches of ``n`` samples each)."""
+    def rows(self, keep: np.ndarray, n: int, derivatives: bool = True) -> _Taps:
+        """The taps of the matches ``keep`` (boolean over K matches of ``n`` samples each); without
+        ``derivatives`` the weights' derivatives are left out (None: the statistics need none)."""
         sel = (np.flatnonzero(keep)[:, None] * n + np.arange(n)).ravel()
-        fields = ("ix", "iy", "tx", "ty", "wx", "wy", "dwx", "dwy")
-        return _Taps(*(np.take(getattr(self, f), sel, axis=-1) for f in fields))
+        fields = ("ix", "iy", "tx", "ty", "wx", "wy") + (("dwx", "dwy") if derivatives else ())
+        taken = [np.take(getattr(self, f), sel, axis=-1) for f in fields]
+        return _Taps(*taken) if derivatives else _Taps(*taken, None, None)
 
 
 def _bspline_weights(t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -458,12 +460,30 @@ def _jacobian(grad: np.ndarray, values: np.ndarray, d: np.ndarray, gain: np.ndar
     return Jt
 
 
-def _noise_factors(taps: _Taps, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+@dataclass(frozen=True)
+class _NoisePolynomials:
+    """The one-axis noise factors of K x n spline samples, (K, n) each: ``q = w^T R w`` (the variance
+    factor of interpolated white noise along x and y) and its derivative ``dq`` w.r.t. the fraction.
+    Computed once per converged block and shared by :func:`_noise_factors` and
+    :func:`_gradient_noise_normal`."""
+
+    qx: np.ndarray
+    qy: np.ndarray
+    dqx: np.ndarray
+    dqy: np.ndarray
+
+    @classmethod
+    def of(cls, taps: _Taps, shape: tuple[int, int]) -> _NoisePolynomials:
+        return cls(_polyval(_Q, taps.tx).reshape(shape), _polyval(_Q, taps.ty).reshape(shape),
+                   _polyval(_DQ, taps.tx).reshape(shape), _polyval(_DQ, taps.ty).reshape(shape))
+
+
+def _noise_factors(taps: _Taps, shape: tuple[int, int],
+                   polys: _NoisePolynomials | None = None) -> tuple[np.ndarray, np.ndarray]:
     """``|K_k|^2 : (K, n)`` (variance factor of interpolated white noise) and its derivative w.r.t.
-    the sample position, (K, 2, n); ``shape = (K, n)``."""
-    qx, qy = _polyval(_Q, taps.tx).reshape(shape), _polyval(_Q, taps.ty).reshape(shape)
-    dqx, dqy = _polyval(_DQ, taps.tx).reshape(shape), _polyval(_DQ, taps.ty).reshape(shape)
-    return qx * qy, np.stack([dqx * qy, qx * dqy], axis=1)
+    the sample position, (K, 2, n); ``shape = (K, n)``; ``polys``: the taps' factors if known."""
+    p = _NoisePolynomials.of(taps, shape) if polys is None else polys
+    return p.qx * p.qy, np.stack([p.dqx * p.qy, p.qx * p.dqy], axis=1)
 
 
 def _noise_variance(r: np.ndarray, k2: np.ndarray, gain: np.ndarray) -> np.ndarray:
@@ -472,16 +492,19 @@ def _noise_variance(r: np.ndarray, k2: np.ndarray, gain: np.ndarray) -> np.ndarr
     return (r * r).sum(1) / ((1.0 + (gain * gain)[:, None] * k2).sum(1) * (n - N_PARAMS) / n)
 
 
-def _gradient_noise_normal(taps: _Taps, d: np.ndarray, gain: np.ndarray, wts: np.ndarray) -> np.ndarray:
+def _gradient_noise_normal(taps: _Taps, d: np.ndarray, gain: np.ndarray, wts: np.ndarray,
+                           polys: _NoisePolynomials | None = None) -> np.ndarray:
     """(K, 8, 8) ``E[Jn^T W Jn] / sigma_n^2``: what the interpolated noise of image 2 adds to the
-    normal matrix through the Jacobian (noisy gradients and values), ``d : (K, 2, n)``.
+    normal matrix through the Jacobian (noisy gradients and values), ``d : (K, 2, n)``; ``polys``:
+    the taps' noise factors if known.
 
     Per sample, ``(dn/dx, dn/dy, n)`` has covariance ``sigma_n^2 S`` with ``S`` built from the
     one-axis factors ``q = w^T R w``, ``s = w'^T R w = q'/2`` and ``qd = w'^T R w'``."""
     k, _, n = d.shape
     shape = (k, n)
-    qx, qy = _polyval(_Q, taps.tx).reshape(shape), _polyval(_Q, taps.ty).reshape(shape)
-    sx, sy = 0.5 * _polyval(_DQ, taps.tx).reshape(shape), 0.5 * _polyval(_DQ, taps.ty).reshape(shape)
+    p = _NoisePolynomials.of(taps, shape) if polys is None else polys
+    qx, qy = p.qx, p.qy
+    sx, sy = 0.5 * p.dqx, 0.5 * p.dqy
     rx, ry = _polyval(_QD, taps.tx).reshape(shape), _polyval(_QD, taps.ty).reshape(shape)
     V = np.concatenate([np.ones((k, 1, n)), d], axis=1) * gain[:, None, None]  # (K, 3, n): gain (1, d_x, d_y)
     # the noise's gradient enters the columns (x2_x, A_00, A_01) as V^T dn/dx and (x2_y, A_10, A_11) as
@@ -542,17 +565,19 @@ def _interpolation_gram(taps: _Taps, b: np.ndarray) -> np.ndarray:
 
 
 def _covariance(Jt: np.ndarray, N: np.ndarray, d: np.ndarray, wts: np.ndarray, r: np.ndarray, taps: _Taps,
-                gain: np.ndarray, mode: str) -> tuple[np.ndarray, np.ndarray]:
-    """(K, 2, 2) covariance of x2 and (K,) noise standard deviation (grey levels), see the module docstring."""
+                gain: np.ndarray, mode: str, polys: _NoisePolynomials | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(K, 2, 2) covariance of x2 and (K,) noise standard deviation (grey levels), see the module
+    docstring; ``polys``: the taps' noise factors if known."""
     n = r.shape[1]
     if mode == "white":
         s02 = (r * r) @ wts / (n - N_PARAMS)
         return s02[:, None, None] * np.linalg.inv(N)[:, :2, :2], np.sqrt(s02)
-    k2, _ = _noise_factors(taps, r.shape)
+    polys = _NoisePolynomials.of(taps, r.shape) if polys is None else polys
+    k2, _ = _noise_factors(taps, r.shape, polys)
     var = _noise_variance(r, k2, gain)
     # N of the noise-free Jacobian: N minus the noise's expected share (errors in variables); where
     # that is not positive definite (noise comparable to the texture, a poor fit) N itself
-    N0 = N - var[:, None, None] * _gradient_noise_normal(taps, d, gain, wts)
+    N0 = N - var[:, None, None] * _gradient_noise_normal(taps, d, gain, wts, polys)
     Ninv = np.linalg.inv(np.where(_well_conditioned(N0)[:, None, None], N0, N))
     b = (Ninv[:, :2, :] @ Jt) * wts  # (K, 2, n): dx2 = b r
     cov = b @ b.transpose(0, 2, 1) + (gain * gain)[:, None, None] * _interpolation_gram(taps, b)
@@ -577,6 +602,16 @@ def _well_conditioned(N: np.ndarray, limit: float = 1e-12) -> np.ndarray:
     s = 1.0 / np.sqrt(np.where(diag > 0, diag, 1.0))
     ev = np.linalg.eigvalsh(N * s[:, :, None] * s[:, None, :])
     return (diag > 0).all(axis=1) & (ev[:, 0] > limit * ev[:, -1])
+
+
+def _singular_values_2x2(A: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Largest and smallest singular values and the determinant of (K, 2, 2) matrices, in closed
+    form: ``s_max,min^2 = (|A|_F^2 +- sqrt(|A|_F^4 - 4 det^2)) / 2`` (NaN where ``A`` is not finite)."""
+    a, b, c, d = A[:, 0, 0], A[:, 0, 1], A[:, 1, 0], A[:, 1, 1]
+    det = a * d - b * c
+    # s_max + s_min = |(a + d, c - b)|, s_max - s_min = |(a - d, c + b)| (exact, no cancellation)
+    plus, minus = np.hypot(a + d, c - b), np.hypot(a - d, c + b)
+    return 0.5 * (plus + minus), 0.5 * np.abs(plus - minus), det
 
 
 def _largest_eigenvalue(cov: np.ndarray) -> np.ndarray:
@@ -677,10 +712,10 @@ def _iterate(state: _State, active: np.ndarray, coeffs2: np.ndarray, template: n
 
     lo, hi = opt.scale_range
     max_shift = float(opt.radius) if opt.max_shift is None else opt.max_shift
-    sv = np.linalg.svd(state.A[active], compute_uv=False)
+    s_max, s_min, det = _singular_values_2x2(state.A[active])
     bad = (~inside | ~cond_ok | ~np.isfinite(step).all(axis=1) | (state.gain[active] <= 0)
            | (np.linalg.norm(state.x2[active] - x2_start[active], axis=1) > max_shift)
-           | (np.linalg.det(state.A[active]) <= 0) | (sv[:, 0] > hi) | (sv[:, 1] < lo))
+           | ~(det > 0) | ~(s_max <= hi) | ~(s_min >= lo))
     done = ~bad & (moved < tolerance)
     if final and done.any():  # the step was below the tolerance: the statistics of this evaluation are final
         idx = active[done]
@@ -690,14 +725,16 @@ def _iterate(state: _State, active: np.ndarray, coeffs2: np.ndarray, template: n
         fit[done] = state.ccc[idx] >= opt.ccc_min
         if fit.any():
             idx = active[fit]
-            Jt, N, taps, rs, gs, ds = Jt[fit], N[fit], taps.rows(fit, len(wts)), r[fit], gain[fit], d[fit]
+            Jt, N, taps, rs, gs, ds = Jt[fit], N[fit], taps.rows(fit, len(wts), derivatives=False), r[fit], gain[fit], d[fit]
+            polys = None
             if opt.noise_model == "interpolation":  # one Newton step from the plain to the noise-corrected cost
-                k2, dk2 = _noise_factors(taps, rs.shape)
+                polys = _NoisePolynomials.of(taps, rs.shape)
+                k2, dk2 = _noise_factors(taps, rs.shape, polys)
                 g = 0.5 * _noise_variance(rs, k2, gs)[:, None] * _noise_gradient(k2, dk2, ds, gs, wts)
                 ok = _well_conditioned(N)
                 corr = np.linalg.solve(np.where(ok[:, None, None], N, np.eye(N_PARAMS)), g[..., None])[..., 0]
                 state.move(idx, np.where(ok[:, None], corr, 0.0))
-            state.cov[idx], state.noise[idx] = _covariance(Jt, N, ds, wts, rs, taps, gs, opt.noise_model)
+            state.cov[idx], state.noise[idx] = _covariance(Jt, N, ds, wts, rs, taps, gs, opt.noise_model, polys)
     return active[~bad & ~done], active[done]
 
 
