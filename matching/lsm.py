@@ -330,8 +330,11 @@ def _taps(x: np.ndarray, y: np.ndarray, shape: tuple[int, int], dtype=np.float64
     h, w = shape
     fx, fy = np.floor(x), np.floor(y)
     inside = (fx >= 1) & (fx <= w - 3) & (fy >= 1) & (fy <= h - 3)
-    fx, fy = np.clip(fx, 1, w - 3), np.clip(fy, 1, h - 3)
-    tx, ty = np.clip(x - fx, 0.0, 1.0), np.clip(y - fy, 0.0, 1.0)
+    if inside.all():  # the common case: no clamping, and the fractions lie in [0, 1) already
+        tx, ty = x - fx, y - fy
+    else:
+        fx, fy = np.clip(fx, 1, w - 3), np.clip(fy, 1, h - 3)
+        tx, ty = np.clip(x - fx, 0.0, 1.0), np.clip(y - fy, 0.0, 1.0)
     wx, dwx = _bspline_weights(tx.astype(dtype, copy=False))  # in the dtype of the coefficients
     wy, dwy = _bspline_weights(ty.astype(dtype, copy=False))
     return _Taps(fx.astype(np.int32) - 1, fy.astype(np.int32) - 1, tx, ty, wx, wy, dwx, dwy), inside
