@@ -40,9 +40,12 @@ The stages, each timed and recorded in the report:
 Work that is independent (features, pairs, triplets, links) goes through one
 ``concurrent.futures`` executor (``--workers N`` processes; a Dask ``distributed`` client's
 executor can be passed in); every random choice is seeded from ``seed`` and the images concerned,
-so the result is the same for any number of workers. Our own process pool is forked anew after the
-features, so that its workers inherit them and a pair task names its two images by index (an
-executor passed in gets the features with every task).
+so the result is the same for any number of workers. Our own worker processes are forked once the
+images are loaded (:func:`prepare_images`) and again after the order is known, so that they
+inherit the images, then the features: a features task names its image and a pair task its two
+images by index (an executor passed in gets the image or the features with every task), and the
+features come back without pyramid level 0, which is the image's own grey values. The images are
+decoded by ``workers`` threads (:func:`load_images`).
 """
 
 from __future__ import annotations
@@ -50,9 +53,8 @@ from __future__ import annotations
 import logging
 import multiprocessing
 import time
-from concurrent.futures import Executor, ProcessPoolExecutor
+from concurrent.futures import Executor, ProcessPoolExecutor, ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
-from functools import partial
 from pathlib import Path
 from typing import Callable, Iterable, Sequence
 
@@ -61,6 +63,7 @@ from tqdm import tqdm
 
 from matching.image_io import Image, ImageError, load_image
 from matching.pairs import FeatureOptions, ImageFeatures, PairMatches, PairOptions, PairSeed, match_pair, prepare_image
+from matching.pyramid import Pyramid
 from sfm.bundle import BundleOptions, BundleProblem, bundle_adjust
 from sfm.bundle.covariance import center_covariance
 from sfm.geometry.camera import Camera
@@ -188,10 +191,33 @@ def _map(executor: Executor | None, fn: Callable, items: Sequence, desc: str, pr
         bar.close()
 
 
-#: The prepared images, inherited by the forked worker processes of our own pool (see
-#: :func:`_inheriting_pool`): a pair task then names its images by index instead of carrying
-#: their pyramids (68 MB per 6-Mpixel image) through a pipe.
+#: The loaded images, then the prepared ones, inherited by the forked worker processes of our own
+#: pool (see :func:`_inheriting_pool`): a features task names its image and a pair task its two
+#: images by index instead of carrying them through a pipe (a 6-Mpixel image is 69 MB, its pyramid
+#: 68 MB; sending either takes 0.4 to 0.6 s of the parent's time, one image after the other).
+_INHERITED_IMAGES: list[Image] = []
 _INHERITED_FEATURES: list[ImageFeatures] = []
+
+
+def _features_task(task: tuple) -> tuple:
+    """The features of one image (by index into the inherited images, or the image itself), returned
+    without pyramid level 0: that is the image's own grey values, which the caller holds already
+    (see :func:`_attach`), so only a third of the pyramid goes back through the pipe."""
+    image, options = task
+    if isinstance(image, int):
+        image = _INHERITED_IMAGES[image]
+    f = prepare_image(image, options)
+    return f.pyramid.levels[1:], f.pyramid.sigma, f.points, f.seconds
+
+
+def _attach(image: Image, detached: tuple) -> ImageFeatures:
+    """The :class:`ImageFeatures` of ``image`` from what :func:`_features_task` returned: level 0 is
+    ``image.gray`` itself (the values :func:`matching.pyramid.build_pyramid` copies), held once."""
+    levels, sigma, points, seconds = detached
+    gray = np.ascontiguousarray(image.gray, dtype=np.float64)
+    if gray is not image.gray:
+        gray.flags.writeable = False
+    return ImageFeatures(Pyramid((gray, *levels), sigma), tuple(points), seconds)
 
 
 def _match_task(task: tuple) -> PairMatches:
@@ -239,26 +265,66 @@ def reverse_pairs(matches: dict[tuple[int, int], PairMatches], n: int, below: in
     return out
 
 
-def _inheriting_pool(pool: ProcessPoolExecutor, workers: int, features: list[ImageFeatures]) -> ProcessPoolExecutor | None:
-    """A new pool of ``workers`` processes forked after ``features`` were stored for them to inherit
-    (the old ``pool`` is shut down); None where processes cannot be forked (the caller keeps
-    ``pool`` and sends the features with the tasks)."""
+def prepare_images(images: Sequence[Image], options: FeatureOptions | None = None, workers: int = 1,
+                   executor: Executor | None = None, progress: bool = False) -> list[ImageFeatures]:
+    """:func:`matching.pairs.prepare_image` of every image, in order: through ``executor`` if given
+    (each task carries its image), else in ``workers`` processes forked for the purpose, which
+    inherit the images (serially for one worker). The features come back without pyramid level 0
+    (:func:`_features_task`); level 0 of each is the image's own ``gray`` array."""
+    opt = FeatureOptions() if options is None else options
+    if executor is None and workers > 1:
+        pool = _inheriting_pool(None, workers, images=images)
+        refs: Sequence = images if pool is None else range(len(images))
+        pool = ProcessPoolExecutor(workers) if pool is None else pool
+        try:
+            detached = _map(pool, _features_task, [(ref, opt) for ref in refs], "features", progress)
+        finally:
+            pool.shutdown()
+            _INHERITED_IMAGES.clear()
+    else:
+        detached = _map(executor, _features_task, [(image, opt) for image in images], "features", progress)
+    return [_attach(image, d) for image, d in zip(images, detached)]
+
+
+def _inheriting_pool(pool: ProcessPoolExecutor | None, workers: int, images: Sequence[Image] = (),
+                     features: Sequence[ImageFeatures] = ()) -> ProcessPoolExecutor | None:
+    """A new pool of ``workers`` processes forked after ``images`` and ``features`` were stored for
+    them to inherit (the old ``pool``, if any, is shut down); None where processes cannot be forked
+    (the caller keeps or makes a pool and sends the data with the tasks)."""
     if "fork" not in multiprocessing.get_all_start_methods():
         return None
-    pool.shutdown()
+    if pool is not None:
+        pool.shutdown()
+    _INHERITED_IMAGES[:] = images
     _INHERITED_FEATURES[:] = features
     return ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("fork"))
 
 
-def _load(paths: Iterable[Path]) -> tuple[list[Image], list[Path], dict]:
+def _try_load(path: Path) -> Image | ImageError:
+    try:
+        return load_image(path)
+    except ImageError as exc:
+        return exc
+
+
+def load_images(paths: Iterable[Path], threads: int = 1) -> tuple[list[Image], list[Path], dict]:
+    """The readable images of ``paths`` (in order), their paths and ``{file name: why}`` of the
+    others (logged); decoded by ``threads`` threads (the decoder and the conversions release the
+    GIL: two threads load the 11 fountain images in 1.2 to 1.7 s instead of 2.0 to 3.3 s)."""
+    paths = list(paths)
+    if threads > 1 and len(paths) > 1:
+        with ThreadPoolExecutor(threads) as pool:
+            loaded = list(pool.map(_try_load, paths))
+    else:
+        loaded = [_try_load(path) for path in paths]
     images, used, unreadable = [], [], {}
-    for path in paths:
-        try:
-            images.append(load_image(path))
+    for path, image in zip(paths, loaded):
+        if isinstance(image, ImageError):
+            unreadable[path.name] = str(image)
+            log.warning("%s", image)
+        else:
+            images.append(image)
             used.append(path)
-        except ImageError as exc:
-            unreadable[path.name] = str(exc)
-            log.warning("%s", exc)
     return images, used, unreadable
 
 
@@ -349,10 +415,10 @@ def reconstruct(images_dir: str | Path, out_dir: str | Path, camera_file: str | 
                     "workers": options.workers, "stages": {},
                     "skipped_files": [p.name for p in listing.skipped]}
     own_pool = executor is None and options.workers > 1
-    pool = ProcessPoolExecutor(options.workers) if own_pool else executor
+    pool = executor
     try:
         with _Stage(report, "load") as st:
-            images, paths, unreadable = _load(listing.images)
+            images, paths, unreadable = load_images(listing.images, options.workers if executor is None else 1)
             st.update(images=len(images), unreadable=unreadable)
         if len(images) < 2:
             raise InputError(f"{listing.folder}: {len(images)} readable image(s); at least 2 are needed"
@@ -361,8 +427,10 @@ def reconstruct(images_dir: str | Path, out_dir: str | Path, camera_file: str | 
         cameras, cam_report = _cameras(images, paths, camera_path, known)
         report["intrinsics"] = cam_report
         with _Stage(report, "features") as st:
-            features = _map(pool, partial(prepare_image, options=options.features), images, "features", options.progress)
+            features = prepare_images(images, options.features, options.workers, executor, options.progress)
             st["points_per_level"] = {n: [len(p) for p in f.points] for n, f in zip(names, features)}
+        if own_pool:
+            pool = ProcessPoolExecutor(options.workers)
         with _Stage(report, "order") as st:
             ordering = choose_order(features, cameras, names, options.order,
                                     replace(options.ordering, seed=options.seed), pool)
@@ -378,7 +446,7 @@ def reconstruct(images_dir: str | Path, out_dir: str | Path, camera_file: str | 
 
         refs: Sequence = features
         if own_pool:
-            forked = _inheriting_pool(pool, options.workers, features)
+            forked = _inheriting_pool(pool, options.workers, features=features)
             if forked is not None:
                 pool, refs = forked, range(len(features))
         with _Stage(report, "pairs") as st:
@@ -428,7 +496,9 @@ def reconstruct(images_dir: str | Path, out_dir: str | Path, camera_file: str | 
         return ReconstructResult([b for b, _, _, _ in finals], names, report, files)
     finally:
         if own_pool:
-            pool.shutdown()
+            if pool is not None:
+                pool.shutdown()
+            _INHERITED_IMAGES.clear()
             _INHERITED_FEATURES.clear()
 
 

@@ -71,6 +71,41 @@ def test_same_seed_same_model_for_any_workers(tmp_path):
         assert np.array_equal(poses[0][k].translation, poses[1][k].translation)
 
 
+def test_an_executor_passed_in_gives_the_same_model(tmp_path):
+    """Through an executor of our caller's (threads here: nothing inherited, the images go with the
+    tasks) the model is that of the serial run."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from sfm.reconstruct import ReconstructOptions, reconstruct
+
+    images = _images(tmp_path, ["0003.jpg", "0004.jpg", "0005.jpg"])
+    options = ReconstructOptions(seed=3, progress=False)
+    serial = reconstruct(images, tmp_path / "serial", CAMERA, options)
+    with ThreadPoolExecutor(2) as pool:
+        threaded = reconstruct(images, tmp_path / "threaded", CAMERA, options, executor=pool)
+    assert len(serial.models) == len(threaded.models) == 1
+    a, b = serial.models[0], threaded.models[0]
+    assert np.array_equal(a.images, b.images) and a.n_points == b.n_points
+    assert all(np.array_equal(p.matrix, q.matrix) for p, q in zip(a.poses, b.poses))
+
+
+def test_features_come_back_without_level_0_and_are_whole_again():
+    """A features task returns the pyramid without level 0; attached to its image it equals the
+    features computed in place, and level 0 is the image's grey array itself (held once)."""
+    from matching.image_io import load_image
+    from matching.pairs import FeatureOptions, prepare_image
+    from sfm.reconstruct import _attach, _features_task
+
+    image = load_image(FOUNTAIN_SAMPLE / "images" / "0003.jpg")
+    detached = _features_task((image, FeatureOptions()))
+    assert len(detached[0]) == len(prepare_image(image).pyramid) - 1
+    attached, direct = _attach(image, detached), prepare_image(image)
+    assert attached.pyramid[0] is image.gray and not attached.pyramid[0].flags.writeable
+    assert len(attached.pyramid) == len(direct.pyramid) and attached.pyramid.sigma == direct.pyramid.sigma
+    for a, b, pa, pb in zip(attached.pyramid, direct.pyramid, attached.points, direct.points):
+        assert np.array_equal(a, b) and np.array_equal(pa.xy, pb.xy) and np.array_equal(pa.cov, pb.cov)
+
+
 def _run(capsys, *args):
     code = main(["reconstruct", *map(str, args), "-q"])
     captured = capsys.readouterr()

@@ -52,7 +52,9 @@ the set's camera first; Strecha, Middlebury and KITTI have no distortion).
 
 ``--timing``: all 11 full-resolution images of strecha_fountain-P11, ours computed fresh (image
 loading, pyramids, Förstner on every level, then matching, LSM and orientation of the pairs
-``(i, i + 1)`` and ``(i, i + 2)``), on ``--workers`` processes (default: the number of cores),
+``(i, i + 1)`` and ``(i, i + 2)``), on ``--workers`` processes (default: the number of cores;
+the images decoded by as many threads and prepared as ``sfm reconstruct`` does it,
+:func:`sfm.reconstruct.prepare_images`),
 against COLMAP's SIFT feature extraction (``pycolmap.extract_features``, CPU, default options)
 plus exhaustive matching (``pycolmap.match_exhaustive``, CPU, default options) of the same
 images into a temporary database; wall times, printed as::
@@ -100,6 +102,7 @@ from sfm.geometry.camera import Camera
 from sfm.geometry.essential import essential_from_pose, symmetric_epipolar_distance
 from sfm.geometry.rigid import Rigid3
 from sfm.geometry.two_view import TwoViewOptions, estimate_two_view
+from sfm.reconstruct import load_images, prepare_images
 
 #: The sets of the issue: Strecha (full resolution), Middlebury, KITTI.
 MATCHING_SETS: tuple[str, ...] = tuple(s for s in GT_SETS if s.startswith(("strecha_", "middlebury_", "kitti_")))
@@ -300,17 +303,6 @@ def summarize(rows: list[dict]) -> dict:
 _TIMING_FEATURES: list[ImageFeatures] = []  # the prepared images, inherited by the forked pair workers
 
 
-def _limit_threads() -> None:
-    """One OpenCV thread per worker process (the processes share the cores)."""
-    import cv2
-
-    cv2.setNumThreads(1)
-
-
-def _prepare_path(path: Path) -> ImageFeatures:
-    return prepare_image(load_image(path), FeatureOptions())
-
-
 def _match_indices(job: tuple[int, int, int, Camera]) -> PairMatches:
     k, i, j, camera = job
     return match_pair(_TIMING_FEATURES[i], _TIMING_FEATURES[j], camera, camera, PairOptions(), make_rng(k))
@@ -322,15 +314,17 @@ def timing_ours(dataset: Dataset, workers: int) -> dict:
     pairs = [(i, i + d) for d in TIMING_OFFSETS for i in range(n - d)]
     context = multiprocessing.get_context("fork")
     start = time.perf_counter()
-    with context.Pool(workers, initializer=_limit_threads) as pool:
-        features = pool.map(_prepare_path, dataset.image_paths, chunksize=1)
-        pool.close()  # let the workers exit (leaving the block would terminate them with SIGTERM)
-        pool.join()
+    # as sfm reconstruct does it: decoded by `workers` threads, prepared in processes that inherit
+    # the images (the features come back without level 0, the image's own grey values)
+    images, _, unreadable = load_images(dataset.image_paths, workers)
+    if unreadable:
+        raise DatasetError(f"{dataset.name}: unreadable images {unreadable}")
+    features = prepare_images(images, FeatureOptions(), workers)
     prepared = time.perf_counter()
     _TIMING_FEATURES[:] = features
     try:
         jobs = [(k, i, j, dataset.camera) for k, (i, j) in enumerate(pairs)]
-        with context.Pool(workers, initializer=_limit_threads) as pool:
+        with context.Pool(workers) as pool:
             results = pool.map(_match_indices, jobs, chunksize=1)
             pool.close()
             pool.join()
