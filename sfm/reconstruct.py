@@ -70,7 +70,7 @@ from sfm.geometry.camera import Camera
 from sfm.inputs import InputError, check_camera_fits, initial_camera, list_images, prepare_output_folder, read_known_cameras
 from sfm.io_utils import atomic_path
 from sfm.orientation import Block, SequenceOptions, TripletOptions, from_pair_matches, orient_sequence
-from sfm.orientation.block import block_problem
+from sfm.orientation.block import blas_limit, block_problem, one_blas_thread
 from sfm.orientation.densify import DensifyOptions, densify_block
 from sfm.orientation.ordering import OrderOptions, check_mode, choose_order, ring_pairs
 from sfm.orientation.triplets import mutual_nearest
@@ -275,7 +275,7 @@ def prepare_images(images: Sequence[Image], options: FeatureOptions | None = Non
     if executor is None and workers > 1:
         pool = _inheriting_pool(None, workers, images=images)
         refs: Sequence = images if pool is None else range(len(images))
-        pool = ProcessPoolExecutor(workers) if pool is None else pool
+        pool = _worker_pool(workers) if pool is None else pool
         try:
             detached = _map(pool, _features_task, [(ref, opt) for ref in refs], "features", progress)
         finally:
@@ -297,7 +297,13 @@ def _inheriting_pool(pool: ProcessPoolExecutor | None, workers: int, images: Seq
         pool.shutdown()
     _INHERITED_IMAGES[:] = images
     _INHERITED_FEATURES[:] = features
-    return ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("fork"))
+    return _worker_pool(workers, "fork")
+
+
+def _worker_pool(workers: int, start_method: str | None = None) -> ProcessPoolExecutor:
+    """Our own pool: ``workers`` processes, BLAS at one thread in each (:func:`one_blas_thread`)."""
+    context = multiprocessing.get_context(start_method) if start_method else None
+    return ProcessPoolExecutor(workers, mp_context=context, initializer=one_blas_thread)
 
 
 def _try_load(path: Path) -> Image | ImageError:
@@ -402,9 +408,19 @@ def reconstruct(images_dir: str | Path, out_dir: str | Path, camera_file: str | 
                 options: ReconstructOptions | None = None, executor: Executor | None = None) -> ReconstructResult:
     """Reconstruct the images of ``images_dir`` into ``out_dir`` (see the module docstring).
 
+    BLAS is held at one thread meanwhile, in this process and in our own worker processes (the
+    products are small, and the workers fill the cores; an executor passed in keeps its workers'
+    settings).
+
     Raises :class:`sfm.inputs.InputError` for bad input (before anything is written);
     images that cannot be read or oriented are listed in the report with the reason.
     """
+    with blas_limit(1):
+        return _reconstruct(images_dir, out_dir, camera_file, options, executor)
+
+
+def _reconstruct(images_dir: str | Path, out_dir: str | Path, camera_file: str | Path | None,
+                 options: ReconstructOptions | None, executor: Executor | None) -> ReconstructResult:
     options = ReconstructOptions() if options is None else options
     t_start = time.perf_counter()
     listing = list_images(images_dir)
@@ -430,7 +446,7 @@ def reconstruct(images_dir: str | Path, out_dir: str | Path, camera_file: str | 
             features = prepare_images(images, options.features, options.workers, executor, options.progress)
             st["points_per_level"] = {n: [len(p) for p in f.points] for n, f in zip(names, features)}
         if own_pool:
-            pool = ProcessPoolExecutor(options.workers)
+            pool = _worker_pool(options.workers)
         with _Stage(report, "order") as st:
             ordering = choose_order(features, cameras, names, options.order,
                                     replace(options.ordering, seed=options.seed), pool)

@@ -199,3 +199,24 @@ def test_an_image_that_cannot_be_oriented_splits_the_sequence_and_is_listed(tmp_
     assert [m["images"] for m in models] == [names] and list(report["not_oriented"]) == ["0004_noise.jpg"]
     res = evaluate_reconstruction(pycolmap.Reconstruction(str(out / "sparse" / "0")), GT)
     assert res["registered"] == 6 and 1e-5 < res["pos_err_median"] < 0.05
+
+
+def _blas_threads() -> list[int]:
+    from threadpoolctl import threadpool_info
+
+    return [lib["num_threads"] for lib in threadpool_info() if lib["user_api"] == "blas"]
+
+
+def test_our_worker_processes_run_blas_on_one_thread():
+    """The engine's pools hold BLAS at one thread per worker (the workers fill the cores); the
+    limit reconstruct sets around its own work restores the threads afterwards."""
+    from sfm.orientation.block import blas_limit
+    from sfm.reconstruct import _worker_pool
+
+    with _worker_pool(2) as pool:
+        counts = [pool.submit(_blas_threads).result() for _ in range(4)]
+    assert counts and all(c and set(c) == {1} for c in counts)
+    before = _blas_threads()
+    with blas_limit(1):
+        assert set(_blas_threads()) == {1}
+    assert _blas_threads() == before

@@ -102,6 +102,7 @@ from sfm.geometry.camera import Camera
 from sfm.geometry.essential import essential_from_pose, symmetric_epipolar_distance
 from sfm.geometry.rigid import Rigid3
 from sfm.geometry.two_view import TwoViewOptions, estimate_two_view
+from sfm.orientation.block import one_blas_thread
 from sfm.reconstruct import load_images, prepare_images
 
 #: The sets of the issue: Strecha (full resolution), Middlebury, KITTI.
@@ -324,7 +325,7 @@ def timing_ours(dataset: Dataset, workers: int) -> dict:
     _TIMING_FEATURES[:] = features
     try:
         jobs = [(k, i, j, dataset.camera) for k, (i, j) in enumerate(pairs)]
-        with context.Pool(workers) as pool:
+        with context.Pool(workers, initializer=one_blas_thread) as pool:
             results = pool.map(_match_indices, jobs, chunksize=1)
             pool.close()
             pool.join()

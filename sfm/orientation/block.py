@@ -41,6 +41,18 @@ MIN_POINT_OBSERVATIONS = 2
 MIN_IMAGE_OBSERVATIONS = 3
 
 
+_WORKER_BLAS_LIMITS: list = []  # the limit of this (worker) process, kept alive (see one_blas_thread)
+
+
+def one_blas_thread() -> None:
+    """Initializer of worker processes: BLAS held at one thread for the rest of the process. The
+    workers fill the cores already, and BLAS threads on top of them only compete for the cores
+    with each other on the small products we make (the overlap scoring of the temple ring on two
+    workers: 4.6 s with OpenBLAS's default threads, 2.1 s with one; serially 4.3 against 4.0 s)."""
+    if threadpool_limits is not None:
+        _WORKER_BLAS_LIMITS.append(threadpool_limits(limits=1, user_api="blas"))
+
+
 def blas_limit(threads: int | None):
     """A context holding the BLAS threads at ``threads`` (nothing when None or without threadpoolctl).
 
