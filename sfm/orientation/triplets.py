@@ -75,6 +75,7 @@ from sfm.geometry.triangulation import triangulate_multiview, triangulate_two_vi
 from sfm.geometry.two_view import TwoViewOptions, TwoViewResult, estimate_two_view
 from sfm.orientation.block import AdjustOptions, Block, adjust_block, blas_limit, make_block
 from sfm.orientation.inputs import Keypoints, PairCorrespondences, SequenceMatches
+from sfm.orientation.linking import LINK_ROBUST_TOLERANCE
 from sfm.orientation.tracks import one_to_one, triplet_tracks
 from sfm.validation import check_fields_at_least, positive
 
@@ -102,7 +103,11 @@ class TripletOptions:
         exceeds this, pixels (also the two-view check of :func:`orient_pair`)
     min_angle_deg : ... or whose triangulation angle is below this, degrees
     min_points : fewer points than this after the check or after the bundle adjustment fail it
-    adjust : the robust bundle adjustment
+    adjust : the robust bundle adjustment; its robust rounds stop at the links' looser function
+        tolerance (:data:`sfm.orientation.linking.LINK_ROBUST_TOLERANCE`; they only decide the
+        outliers, the last round of least squares keeps the solver's): on lund_door's ten
+        triplets 6.7 s of CPU instead of 18.3 s, the triplets' camera centres within 4e-4 of
+        their baseline of those at the strict tolerance
     chain_fallback : where the pair (a, c) has no pose or gives no consistent triplet, orient
         camera c from the pair (b, c) chained to (a, b) instead (wide baselines, where the pair
         of every second image is the first to fail)
@@ -137,7 +142,7 @@ class TripletOptions:
     max_reproj_px: float = 3.0
     min_angle_deg: float = 1.0
     min_points: int = 20
-    adjust: AdjustOptions = field(default_factory=AdjustOptions)
+    adjust: AdjustOptions = field(default_factory=lambda: AdjustOptions(robust_function_tolerance=LINK_ROBUST_TOLERANCE))
     chain_fallback: bool = True
     chain_tolerance_px: float = 1.5
     chain_min_points: int = 10
