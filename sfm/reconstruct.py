@@ -41,11 +41,11 @@ Work that is independent (features, pairs, triplets, links) goes through one
 ``concurrent.futures`` executor (``--workers N`` processes; a Dask ``distributed`` client's
 executor can be passed in); every random choice is seeded from ``seed`` and the images concerned,
 so the result is the same for any number of workers. Our own worker processes are forked once the
-images are loaded (:func:`prepare_images`) and again after the order is known, so that they
-inherit the images, then the features: a features task names its image and a pair task its two
-images by index (an executor passed in gets the image or the features with every task), and the
-features come back without pyramid level 0, which is the image's own grey values. The images are
-decoded by ``workers`` threads (:func:`load_images`).
+images are loaded (:func:`prepare_images`) and again once they are prepared, so that they inherit
+the images, then the features: a features task names its image and a pair task its two images by
+index (an executor passed in gets the image or the features with every task), and the features
+come back without pyramid level 0, which is the image's own grey values. The images are decoded
+by ``workers`` threads (:func:`load_images`).
 """
 
 from __future__ import annotations
@@ -192,7 +192,7 @@ def _map(executor: Executor | None, fn: Callable, items: Sequence, desc: str, pr
 
 
 #: The loaded images, then the prepared ones, inherited by the forked worker processes of our own
-#: pool (see :func:`_inheriting_pool`): a features task names its image and a pair task its two
+#: pool (see :func:`_own_pool`): a features task names its image and a pair task its two
 #: images by index instead of carrying them through a pipe (a 6-Mpixel image is 69 MB, its pyramid
 #: 68 MB; sending either takes 0.4 to 0.6 s of the parent's time, one image after the other).
 _INHERITED_IMAGES: list[Image] = []
@@ -273,9 +273,8 @@ def prepare_images(images: Sequence[Image], options: FeatureOptions | None = Non
     (:func:`_features_task`); level 0 of each is the image's own ``gray`` array."""
     opt = FeatureOptions() if options is None else options
     if executor is None and workers > 1:
-        pool = _inheriting_pool(None, workers, images=images)
-        refs: Sequence = images if pool is None else range(len(images))
-        pool = _worker_pool(workers) if pool is None else pool
+        pool, inherited = _own_pool(workers, images=images)
+        refs: Sequence = range(len(images)) if inherited else images
         try:
             detached = _map(pool, _features_task, [(ref, opt) for ref in refs], "features", progress)
         finally:
@@ -286,24 +285,18 @@ def prepare_images(images: Sequence[Image], options: FeatureOptions | None = Non
     return [_attach(image, d) for image, d in zip(images, detached)]
 
 
-def _inheriting_pool(pool: ProcessPoolExecutor | None, workers: int, images: Sequence[Image] = (),
-                     features: Sequence[ImageFeatures] = ()) -> ProcessPoolExecutor | None:
-    """A new pool of ``workers`` processes forked after ``images`` and ``features`` were stored for
-    them to inherit (the old ``pool``, if any, is shut down); None where processes cannot be forked
-    (the caller keeps or makes a pool and sends the data with the tasks)."""
+def _own_pool(workers: int, images: Sequence[Image] = (),
+              features: Sequence[ImageFeatures] = ()) -> tuple[ProcessPoolExecutor, bool]:
+    """Our own pool of ``workers`` processes, BLAS at one thread in each (:func:`one_blas_thread`),
+    and whether it inherits ``images`` and ``features``: forked after they were stored for it
+    (True), or, where processes cannot be forked, a plain pool to which the tasks carry the data
+    (False)."""
     if "fork" not in multiprocessing.get_all_start_methods():
-        return None
-    if pool is not None:
-        pool.shutdown()
+        return ProcessPoolExecutor(workers, initializer=one_blas_thread), False
     _INHERITED_IMAGES[:] = images
     _INHERITED_FEATURES[:] = features
-    return _worker_pool(workers, "fork")
-
-
-def _worker_pool(workers: int, start_method: str | None = None) -> ProcessPoolExecutor:
-    """Our own pool: ``workers`` processes, BLAS at one thread in each (:func:`one_blas_thread`)."""
-    context = multiprocessing.get_context(start_method) if start_method else None
-    return ProcessPoolExecutor(workers, mp_context=context, initializer=one_blas_thread)
+    context = multiprocessing.get_context("fork")
+    return ProcessPoolExecutor(workers, mp_context=context, initializer=one_blas_thread), True
 
 
 def _try_load(path: Path) -> Image | ImageError:
@@ -445,26 +438,24 @@ def _reconstruct(images_dir: str | Path, out_dir: str | Path, camera_file: str |
         with _Stage(report, "features") as st:
             features = prepare_images(images, options.features, options.workers, executor, options.progress)
             st["points_per_level"] = {n: [len(p) for p in f.points] for n, f in zip(names, features)}
-        if own_pool:
-            pool = _worker_pool(options.workers)
+        refs: Sequence = features  # what a pair task names an image by
+        if own_pool:  # forked now, so that the workers inherit the features
+            pool, inherited = _own_pool(options.workers, features=features)
+            if inherited:
+                refs = range(len(features))
         with _Stage(report, "order") as st:
             ordering = choose_order(features, cameras, names, options.order,
                                     replace(options.ordering, seed=options.seed), pool)
             st.update(ordering.report)
         # from here on the images are in sequence order; names keep the files' names
-        images, paths, names, cameras, features = ([seq[v] for v in ordering.order]
-                                                   for seq in (images, paths, names, cameras, features))
+        images, paths, names, cameras, features, refs = ([seq[v] for v in ordering.order]
+                                                         for seq in (images, paths, names, cameras, features, refs))
         n = len(images)
         pairs = [(i, j) for i in range(n) for j in range(i + 1, min(i + options.neighbours, n - 1) + 1)]
         if ordering.ring:
             listed = set(pairs)
             pairs += [p for p in ring_pairs(n, options.neighbours) if p not in listed]
 
-        refs: Sequence = features
-        if own_pool:
-            forked = _inheriting_pool(pool, options.workers, features=features)
-            if forked is not None:
-                pool, refs = forked, range(len(features))
         with _Stage(report, "pairs") as st:
             tasks = [(refs[i], refs[j], cameras[i], cameras[j], options.pairs, (options.seed, i, j)) for i, j in pairs]
             results = _map(pool, _match_task, tasks, "pairs", options.progress)

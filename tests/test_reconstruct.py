@@ -211,9 +211,9 @@ def test_our_worker_processes_run_blas_on_one_thread():
     """The engine's pools hold BLAS at one thread per worker (the workers fill the cores); the
     limit reconstruct sets around its own work restores the threads afterwards."""
     from sfm.orientation.block import blas_limit
-    from sfm.reconstruct import _worker_pool
+    from sfm.reconstruct import _own_pool
 
-    with _worker_pool(2) as pool:
+    with _own_pool(2)[0] as pool:
         counts = [pool.submit(_blas_threads).result() for _ in range(4)]
     assert counts and all(c and set(c) == {1} for c in counts)
     before = _blas_threads()
