@@ -139,7 +139,7 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
         handler.setLevel(logging.DEBUG)
         log.addHandler(handler)
         log.setLevel(logging.DEBUG)
-        result = reconstruct(args.images, out, args.camera, options)
+        result = reconstruct(args.images, out, args.camera, options, scratch_dir=args.scratch)
     finally:
         if handler is not None:
             log.removeHandler(handler)
@@ -195,6 +195,9 @@ def build_parser() -> argparse.ArgumentParser:
     rc.add_argument("--order", choices=("name", "overlap", "auto"), default="auto",
                     help="sequence order: by file name, by the overlap of the images, or auto (default: the "
                          "overlap order where the names get it clearly wrong, up to 40 images)")
+    rc.add_argument("--scratch", type=Path, default=None,
+                    help="folder for the decoded images and their features during the run (a hidden folder "
+                         "inside it, removed at the end; about 80 MB per 6-Mpixel image; default OUT_DIR)")
     rc.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     rc.set_defaults(func=cmd_reconstruct)
     ev = sub.add_parser("evaluate", help="camera errors of a COLMAP model against a reference model (JSON line)")

@@ -37,21 +37,26 @@ The stages, each timed and recorded in the report:
    model first), ``points.ply`` (the points of all models, coloured), ``report.json`` and
    ``reconstruct.log``; each file appears complete or not at all.
 
-Work that is independent (features, pairs, triplets, links) goes through one
+Work that is independent (loading, features, pairs, triplets, links) goes through one
 ``concurrent.futures`` executor (``--workers N`` processes; a Dask ``distributed`` client's
 executor can be passed in); every random choice is seeded from ``seed`` and the images concerned,
-so the result is the same for any number of workers. Our own worker processes are forked once the
-images are loaded (:func:`prepare_images`) and again once they are prepared, so that they inherit
-the images, then the features: a features task names its image and a pair task its two images by
-index (an executor passed in gets the image or the features with every task), and the features
-come back without pyramid level 0, which is the image's own grey values. The images are decoded
-by ``workers`` threads (:func:`load_images`).
+so the result is the same for any number of workers. With our own workers (and serially) the
+images and their features live in a scratch folder for the length of the run
+(:mod:`sfm.feature_store`; ``scratch_dir``, by default a hidden folder in the output folder,
+removed at the end): a worker decodes an image and writes it there, another computes its features
+from the mapped file and writes them beside it, and a pair task names its two images by their
+store entries, so that no process holds more than the images it works on (the operating system
+keeps the files' pages in memory while there is room). An executor passed in instead gets the
+image or the features with every task, and the images are held in memory.
 """
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import multiprocessing
+import shutil
+import tempfile
 import time
 from concurrent.futures import Executor, ProcessPoolExecutor, ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
@@ -66,6 +71,7 @@ from matching.pairs import FeatureOptions, ImageFeatures, PairMatches, PairOptio
 from matching.pyramid import Pyramid
 from sfm.bundle import BundleOptions, BundleProblem, bundle_adjust
 from sfm.bundle.covariance import center_covariance
+from sfm.feature_store import StoredFeatures, StoredImage, forget, opened, store_features, store_image
 from sfm.geometry.camera import Camera
 from sfm.inputs import InputError, check_camera_fits, initial_camera, list_images, prepare_output_folder, read_known_cameras
 from sfm.io_utils import atomic_path
@@ -191,12 +197,10 @@ def _map(executor: Executor | None, fn: Callable, items: Sequence, desc: str, pr
         bar.close()
 
 
-#: The loaded images, then the prepared ones, inherited by the forked worker processes of our own
-#: pool (see :func:`_own_pool`): a features task names its image and a pair task its two
-#: images by index instead of carrying them through a pipe (a 6-Mpixel image is 69 MB, its pyramid
-#: 68 MB; sending either takes 0.4 to 0.6 s of the parent's time, one image after the other).
+#: The loaded images, inherited by the forked worker processes of :func:`prepare_images`' own pool
+#: (see :func:`_own_pool`): a features task names its image by index instead of carrying it through
+#: a pipe (a 6-Mpixel image is 69 MB; sending it takes 0.4 to 0.6 s of the parent's time).
 _INHERITED_IMAGES: list[Image] = []
-_INHERITED_FEATURES: list[ImageFeatures] = []
 
 
 def _features_task(task: tuple) -> tuple:
@@ -220,10 +224,26 @@ def _attach(image: Image, detached: tuple) -> ImageFeatures:
     return ImageFeatures(Pyramid((gray, *levels), sigma), tuple(points), seconds)
 
 
+def _load_task(task: tuple) -> StoredImage | ImageError:
+    """Decode one image into the scratch store (or say why it cannot be read)."""
+    path, folder, key = task
+    try:
+        image = load_image(path)
+    except ImageError as exc:
+        return exc
+    return store_image(folder, key, image)
+
+
+def _stored_features_task(task: tuple) -> StoredFeatures:
+    """The features of one stored image, written beside it."""
+    stored, options = task
+    return store_features(stored, prepare_image(stored.open(), options))
+
+
 def _match_task(task: tuple) -> PairMatches:
     f1, f2, cam1, cam2, pair_options, seed, *start = task
-    if isinstance(f1, int):  # indices into the features inherited from the parent process
-        f1, f2 = _INHERITED_FEATURES[f1], _INHERITED_FEATURES[f2]
+    if isinstance(f1, StoredFeatures):  # the two images mapped from the scratch store
+        f1, f2 = opened(f1), opened(f2)
     return match_pair(f1, f2, cam1, cam2, pair_options, np.random.default_rng(list(seed)),
                       seed=start[0] if start else None)
 
@@ -285,18 +305,34 @@ def prepare_images(images: Sequence[Image], options: FeatureOptions | None = Non
     return [_attach(image, d) for image, d in zip(images, detached)]
 
 
-def _own_pool(workers: int, images: Sequence[Image] = (),
-              features: Sequence[ImageFeatures] = ()) -> tuple[ProcessPoolExecutor, bool]:
+def _own_pool(workers: int, images: Sequence[Image] = ()) -> tuple[ProcessPoolExecutor, bool]:
     """Our own pool of ``workers`` processes, BLAS at one thread in each (:func:`one_blas_thread`),
-    and whether it inherits ``images`` and ``features``: forked after they were stored for it
-    (True), or, where processes cannot be forked, a plain pool to which the tasks carry the data
-    (False)."""
+    and whether it inherits ``images``: forked after they were stored for it (True), or, where
+    processes cannot be forked, a plain pool to which the tasks carry the data (False)."""
     if "fork" not in multiprocessing.get_all_start_methods():
         return ProcessPoolExecutor(workers, initializer=one_blas_thread), False
     _INHERITED_IMAGES[:] = images
-    _INHERITED_FEATURES[:] = features
     context = multiprocessing.get_context("fork")
     return ProcessPoolExecutor(workers, mp_context=context, initializer=one_blas_thread), True
+
+
+def load_stored(paths: Iterable[Path], folder: Path, executor: Executor | None = None,
+                progress: bool = False) -> tuple[list[Image], list[Path], dict, list[StoredImage]]:
+    """The readable images of ``paths`` (in order) decoded into the scratch store ``folder``
+    (through ``executor`` if given): the images mapped from their files, their paths, ``{file name:
+    why}`` of the others (logged) and the store entries."""
+    paths = list(paths)
+    loaded = _map(executor, _load_task, [(path, folder, f"{k:05d}") for k, path in enumerate(paths)], "load", progress)
+    images, used, unreadable, stored = [], [], {}, []
+    for path, entry in zip(paths, loaded):
+        if isinstance(entry, ImageError):
+            unreadable[path.name] = str(entry)
+            log.warning("%s", entry)
+        else:
+            images.append(entry.open())
+            used.append(path)
+            stored.append(entry)
+    return images, used, unreadable, stored
 
 
 def _try_load(path: Path) -> Image | ImageError:
@@ -398,8 +434,13 @@ def final_adjustment(block: Block, refine_intrinsics: bool, options: Reconstruct
 
 
 def reconstruct(images_dir: str | Path, out_dir: str | Path, camera_file: str | Path | None = None,
-                options: ReconstructOptions | None = None, executor: Executor | None = None) -> ReconstructResult:
+                options: ReconstructOptions | None = None, executor: Executor | None = None,
+                scratch_dir: str | Path | None = None) -> ReconstructResult:
     """Reconstruct the images of ``images_dir`` into ``out_dir`` (see the module docstring).
+
+    ``scratch_dir``: where the scratch folder of the images and features goes (a fresh hidden
+    folder inside it, removed at the end; default ``out_dir``); about 80 MB per 6-Mpixel image.
+    Not used with an ``executor`` passed in, whose tasks carry the data.
 
     BLAS is held at one thread meanwhile, in this process and in our own worker processes (the
     products are small, and the workers fill the cores; an executor passed in keeps its workers'
@@ -409,15 +450,18 @@ def reconstruct(images_dir: str | Path, out_dir: str | Path, camera_file: str | 
     images that cannot be read or oriented are listed in the report with the reason.
     """
     with blas_limit(1):
-        return _reconstruct(images_dir, out_dir, camera_file, options, executor)
+        return _reconstruct(images_dir, out_dir, camera_file, options, executor, scratch_dir)
 
 
 def _reconstruct(images_dir: str | Path, out_dir: str | Path, camera_file: str | Path | None,
-                 options: ReconstructOptions | None, executor: Executor | None) -> ReconstructResult:
+                 options: ReconstructOptions | None, executor: Executor | None,
+                 scratch_dir: str | Path | None) -> ReconstructResult:
     options = ReconstructOptions() if options is None else options
     t_start = time.perf_counter()
     listing = list_images(images_dir)
     out = prepare_output_folder(out_dir)
+    stored = executor is None  # the images and features go through a scratch store
+    scratch_parent = _scratch_parent(scratch_dir) if stored and scratch_dir is not None else out
     camera_path = Path(camera_file) if camera_file is not None else None
     known = read_known_cameras(camera_path) if camera_path is not None else None  # fails early on a bad file
     report: dict = {"images_dir": str(listing.folder), "out_dir": str(out), "seed": options.seed,
@@ -425,9 +469,19 @@ def _reconstruct(images_dir: str | Path, out_dir: str | Path, camera_file: str |
                     "skipped_files": [p.name for p in listing.skipped]}
     own_pool = executor is None and options.workers > 1
     pool = executor
+    scratch = None
     try:
+        if own_pool:  # forked before anything is loaded: the tasks name their data in the store
+            pool, _ = _own_pool(options.workers)
+        if stored:
+            scratch = Path(tempfile.mkdtemp(prefix=".sfm-scratch-", dir=scratch_parent))
+            report["scratch_dir"] = str(scratch_parent)
         with _Stage(report, "load") as st:
-            images, paths, unreadable = load_images(listing.images, options.workers if executor is None else 1)
+            if stored:
+                with _scratch_errors(scratch):
+                    images, paths, unreadable, entries = load_stored(listing.images, scratch, pool, options.progress)
+            else:
+                images, paths, unreadable = load_images(listing.images)
             st.update(images=len(images), unreadable=unreadable)
         if len(images) < 2:
             raise InputError(f"{listing.folder}: {len(images)} readable image(s); at least 2 are needed"
@@ -436,13 +490,16 @@ def _reconstruct(images_dir: str | Path, out_dir: str | Path, camera_file: str |
         cameras, cam_report = _cameras(images, paths, camera_path, known)
         report["intrinsics"] = cam_report
         with _Stage(report, "features") as st:
-            features = prepare_images(images, options.features, options.workers, executor, options.progress)
+            refs: Sequence  # what a pair task names an image by
+            if stored:
+                with _scratch_errors(scratch):
+                    refs = _map(pool, _stored_features_task, [(e, options.features) for e in entries], "features",
+                                options.progress)
+                features = [e.open() for e in refs]
+            else:
+                features = prepare_images(images, options.features, 1, executor, options.progress)
+                refs = features
             st["points_per_level"] = {n: [len(p) for p in f.points] for n, f in zip(names, features)}
-        refs: Sequence = features  # what a pair task names an image by
-        if own_pool:  # forked now, so that the workers inherit the features
-            pool, inherited = _own_pool(options.workers, features=features)
-            if inherited:
-                refs = range(len(features))
         with _Stage(report, "order") as st:
             ordering = choose_order(features, cameras, names, options.order,
                                     replace(options.ordering, seed=options.seed), pool)
@@ -502,11 +559,29 @@ def _reconstruct(images_dir: str | Path, out_dir: str | Path, camera_file: str |
         files["report"] = str(out / "report.json")
         return ReconstructResult([b for b, _, _, _ in finals], names, report, files)
     finally:
-        if own_pool:
-            if pool is not None:
-                pool.shutdown()
-            _INHERITED_IMAGES.clear()
-            _INHERITED_FEATURES.clear()
+        if own_pool and pool is not None:
+            pool.shutdown()
+        if scratch is not None:
+            forget(scratch)
+            shutil.rmtree(scratch, ignore_errors=True)
+
+
+@contextlib.contextmanager
+def _scratch_errors(folder: Path):
+    """A file of the scratch store that cannot be written (a full disk) as an :class:`InputError`."""
+    try:
+        yield
+    except OSError as exc:
+        raise InputError(f"{folder}: cannot write the scratch files of the images "
+                         f"({exc.strerror or exc}); free some space or choose another folder (--scratch)") from None
+
+
+def _scratch_parent(folder: str | Path) -> Path:
+    """``folder`` created if needed and checked for writing, as the scratch folder's place."""
+    try:
+        return prepare_output_folder(folder)
+    except InputError as exc:
+        raise InputError(str(exc).replace("output folder", "scratch folder")) from None
 
 
 def _why_not(v: int, seq_report: dict, matches: dict, names: list[str]) -> str:

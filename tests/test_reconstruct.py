@@ -35,6 +35,7 @@ def test_sample_is_reconstructed_accurately(four_image_run):
     out = four_image_run
     assert {"sparse", "points.ply", "report.json", "reconstruct.log"} <= {p.name for p in out.iterdir()}
     assert not [p for p in out.rglob(".*tmp*")]
+    assert not [p for p in out.iterdir() if p.name.startswith(".sfm-scratch")]  # removed at the end
     rec = pycolmap.Reconstruction(str(out / "sparse" / "0"))
     res = evaluate_reconstruction(rec, GT)
     assert res["registered"] == 4 and res["points3D"] > 300
@@ -60,11 +61,14 @@ def test_sample_is_reconstructed_accurately(four_image_run):
 def test_same_seed_same_model_for_any_workers(tmp_path):
     images = _images(tmp_path, ["0003.jpg", "0004.jpg", "0005.jpg"])
     poses = []
-    for workers in ("1", "2"):
+    scratch = tmp_path / "scratch"  # the second run keeps its images and features there meanwhile
+    for workers, extra in (("1", []), ("2", ["--scratch", str(scratch)])):
         out = tmp_path / f"out{workers}"
         assert main(["reconstruct", str(images), "-o", str(out), "--camera", str(CAMERA), "--workers", workers,
-                     "--seed", "3", "-q"]) == 0
+                     "--seed", "3", "-q", *extra]) == 0
         poses.append(poses_of(pycolmap.Reconstruction(str(out / "sparse" / "0"))))
+    assert scratch.is_dir() and not list(scratch.iterdir())  # its scratch folder is gone again
+    assert json.loads((tmp_path / "out2" / "report.json").read_text())["scratch_dir"] == str(scratch)
     assert poses[0].keys() == poses[1].keys()
     for k in poses[0]:
         assert np.array_equal(poses[0][k].rotation, poses[1][k].rotation)
@@ -151,6 +155,11 @@ def test_camera_file_that_does_not_fit(tmp_path, capsys):
     (tmp_path / "file").write_text("x")
     code, err = _run(capsys, images, "-o", tmp_path / "file" / "out", "--camera", CAMERA)
     assert code == 2 and "output folder" in err
+    code, err = _run(capsys, images, "-o", tmp_path / "out2", "--camera", CAMERA, "--scratch", tmp_path / "file" / "s")
+    assert code == 2 and "scratch folder" in err and "file" in err
+    # the misfit is found once the images are decoded, into the scratch folder: that is removed again
+    for out in ("out", "out2"):
+        assert not [p for p in (tmp_path / out).iterdir() if p.name != "reconstruct.log"]
 
 
 def test_an_image_that_cannot_be_oriented_splits_the_sequence_and_is_listed(tmp_path):
@@ -220,3 +229,22 @@ def test_our_worker_processes_run_blas_on_one_thread():
     with blas_limit(1):
         assert set(_blas_threads()) == {1}
     assert _blas_threads() == before
+
+
+def test_a_full_scratch_disk_is_a_clear_error(tmp_path, monkeypatch):
+    """A scratch file that cannot be written (here: as on a full disk) ends the run with a message
+    naming the folder and the cause; the scratch folder is removed, nothing is left in OUT_DIR."""
+    import errno
+
+    from sfm import feature_store
+    from sfm.inputs import InputError
+    from sfm.reconstruct import ReconstructOptions, reconstruct
+
+    def full(path, array):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(feature_store, "_save", full)
+    images = _images(tmp_path, ["0003.jpg", "0004.jpg"])
+    with pytest.raises(InputError, match="scratch files.*No space left on device.*--scratch"):
+        reconstruct(images, tmp_path / "out", CAMERA, ReconstructOptions(progress=False))
+    assert not list((tmp_path / "out").iterdir())
