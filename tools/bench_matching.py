@@ -53,8 +53,9 @@ the set's camera first; Strecha, Middlebury and KITTI have no distortion).
 ``--timing``: all 11 full-resolution images of strecha_fountain-P11, ours computed fresh (image
 loading, pyramids, Förstner on every level, then matching, LSM and orientation of the pairs
 ``(i, i + 1)`` and ``(i, i + 2)``), on ``--workers`` processes (default: the number of cores;
-the images decoded by as many threads and prepared as ``sfm reconstruct`` does it,
-:func:`sfm.reconstruct.prepare_images`),
+the images decoded by as many threads and prepared in processes forked to inherit them,
+:func:`sfm.reconstruct.prepare_images`; ``sfm reconstruct`` itself passes them through its
+scratch store instead, in the same time, see docs/BENCHMARKS.md),
 against COLMAP's SIFT feature extraction (``pycolmap.extract_features``, CPU, default options)
 plus exhaustive matching (``pycolmap.match_exhaustive``, CPU, default options) of the same
 images into a temporary database; wall times, printed as::
@@ -315,8 +316,8 @@ def timing_ours(dataset: Dataset, workers: int) -> dict:
     pairs = [(i, i + d) for d in TIMING_OFFSETS for i in range(n - d)]
     context = multiprocessing.get_context("fork")
     start = time.perf_counter()
-    # as sfm reconstruct does it: decoded by `workers` threads, prepared in processes that inherit
-    # the images (the features come back without level 0, the image's own grey values)
+    # decoded by `workers` threads, prepared in processes that inherit the images (the features come
+    # back without level 0, the image's own grey values)
     images, _, unreadable = load_images(dataset.image_paths, workers)
     if unreadable:
         raise DatasetError(f"{dataset.name}: unreadable images {unreadable}")
