@@ -59,6 +59,7 @@ class StoredImage:
     orientation_applied: int
 
     def file(self, what: str) -> Path:
+        """The file of ``what`` (``gray``, ``color``, ``level<l>``) of this image."""
         return self.folder / f"{self.key}.{what}.npy"
 
     def open(self) -> Image:

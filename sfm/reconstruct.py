@@ -323,16 +323,8 @@ def load_stored(paths: Iterable[Path], folder: Path, executor: Executor | None =
     why}`` of the others (logged) and the store entries."""
     paths = list(paths)
     loaded = _map(executor, _load_task, [(path, folder, f"{k:05d}") for k, path in enumerate(paths)], "load", progress)
-    images, used, unreadable, stored = [], [], {}, []
-    for path, entry in zip(paths, loaded):
-        if isinstance(entry, ImageError):
-            unreadable[path.name] = str(entry)
-            log.warning("%s", entry)
-        else:
-            images.append(entry.open())
-            used.append(path)
-            stored.append(entry)
-    return images, used, unreadable, stored
+    stored, used, unreadable = _readable(paths, loaded)
+    return [entry.open() for entry in stored], used, unreadable, stored
 
 
 def _try_load(path: Path) -> Image | ImageError:
@@ -352,15 +344,21 @@ def load_images(paths: Iterable[Path], threads: int = 1) -> tuple[list[Image], l
             loaded = list(pool.map(_try_load, paths))
     else:
         loaded = [_try_load(path) for path in paths]
-    images, used, unreadable = [], [], {}
-    for path, image in zip(paths, loaded):
-        if isinstance(image, ImageError):
-            unreadable[path.name] = str(image)
-            log.warning("%s", image)
+    return _readable(paths, loaded)
+
+
+def _readable(paths: Sequence[Path], loaded: Sequence) -> tuple[list, list[Path], dict]:
+    """The entries of ``loaded`` (one per path) that are not an :class:`ImageError`, their paths, and
+    ``{file name: why}`` of the others (logged)."""
+    good, used, unreadable = [], [], {}
+    for path, entry in zip(paths, loaded):
+        if isinstance(entry, ImageError):
+            unreadable[path.name] = str(entry)
+            log.warning("%s", entry)
         else:
-            images.append(image)
+            good.append(entry)
             used.append(path)
-    return images, used, unreadable
+    return good, used, unreadable
 
 
 def _cameras(images: Sequence[Image], paths: Sequence[Path], camera_file: Path | None,
