@@ -154,6 +154,17 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
     return 0 if models else 1
 
 
+def cmd_undistort(args: argparse.Namespace) -> int:
+    from sfm.undistort import UndistortOptions, undistort_model
+
+    try:
+        options = UndistortOptions(workers=args.workers, text=args.text, progress=not args.quiet)
+    except ValueError as exc:
+        raise InputError(f"option {exc}") from None
+    print(json.dumps(undistort_model(args.model, args.images, args.out, options)))
+    return 0
+
+
 def cmd_compare(args: argparse.Namespace) -> int:
     from sfm.colmap_reference import ColmapOptions
     from sfm.compare import CompareOptions, compare
@@ -200,6 +211,15 @@ def build_parser() -> argparse.ArgumentParser:
                          "inside it, removed at the end; about 80 MB per 6-Mpixel image; default OUT_DIR)")
     rc.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     rc.set_defaults(func=cmd_reconstruct)
+    ud = sub.add_parser("undistort", help="the images and the model with pinhole cameras (for dense matching, "
+                                          "Gaussian splatting): OUT_DIR/images, OUT_DIR/sparse/0")
+    ud.add_argument("model", type=Path, help="COLMAP model folder, e.g. OUT_DIR/sparse/0 of sfm reconstruct")
+    ud.add_argument("images", type=Path, help="folder of the model's images")
+    ud.add_argument("-o", "--out", type=Path, required=True, help="output folder")
+    ud.add_argument("--workers", type=int, default=1, help="threads resampling the images (default 1)")
+    ud.add_argument("--text", action="store_true", help="also write the model as COLMAP text files")
+    ud.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    ud.set_defaults(func=cmd_undistort)
     ev = sub.add_parser("evaluate", help="camera errors of a COLMAP model against a reference model (JSON line)")
     ev.add_argument("model", type=Path, help="COLMAP model folder (binary or text)")
     ev.add_argument("gt", type=Path, help="reference COLMAP model folder; images are matched by file name")

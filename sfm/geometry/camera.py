@@ -418,26 +418,30 @@ class Camera:
         xn = self.cam_from_img(xy)
         return xn * self.focal + self.principal_point
 
-    def undistortion_maps(self) -> tuple[np.ndarray, np.ndarray]:
+    def undistortion_maps(self, target: "Camera | None" = None) -> tuple[np.ndarray, np.ndarray]:
         """Maps for ``cv2.remap(image, map_x, map_y, ...)`` giving the undistorted image.
 
-        Pixel ``(x, y)`` of the undistorted image (camera :meth:`undistorted`, same size)
-        takes its value at ``(map_x[y, x], map_y[y, x])`` of this camera's image. Both use
-        our pixel convention, which is also OpenCV's (pixel centres at integers).
+        Pixel ``(x, y)`` of the undistorted image (camera ``target``, a camera without
+        distortion, by default :meth:`undistorted`) takes its value at
+        ``(map_x[y, x], map_y[y, x])`` of this camera's image. Both use our pixel convention,
+        which is also OpenCV's (pixel centres at integers).
 
         Returns
         -------
-        map_x, map_y : (H, W) float32 source pixel coordinates
+        map_x, map_y : (H_target, W_target) float32 source pixel coordinates
         """
-        map_x = np.empty((self.height, self.width), dtype=np.float32)
-        map_y = np.empty((self.height, self.width), dtype=np.float32)
-        focal, pp = self.focal, self.principal_point
-        xs = (np.arange(self.width, dtype=np.float64) - pp[0]) / focal[0]
-        for row0 in range(0, self.height, _MAP_BLOCK_ROWS):
-            rows = np.arange(row0, min(row0 + _MAP_BLOCK_ROWS, self.height), dtype=np.float64)
+        target = self.undistorted() if target is None else target
+        if target.has_distortion:
+            raise ValueError(f"target: must be a camera without distortion, got {target.model} {target.params}")
+        map_x = np.empty((target.height, target.width), dtype=np.float32)
+        map_y = np.empty((target.height, target.width), dtype=np.float32)
+        focal, pp = target.focal, target.principal_point
+        xs = (np.arange(target.width, dtype=np.float64) - pp[0]) / focal[0]
+        for row0 in range(0, target.height, _MAP_BLOCK_ROWS):
+            rows = np.arange(row0, min(row0 + _MAP_BLOCK_ROWS, target.height), dtype=np.float64)
             ys = (rows - pp[1]) / focal[1]
             xn = np.stack(np.broadcast_arrays(xs[None, :], ys[:, None]), -1).reshape(-1, 2)
-            src = self._img_from_normalized(xn).reshape(len(rows), self.width, 2)
+            src = self._img_from_normalized(xn).reshape(len(rows), target.width, 2)
             map_x[row0 : row0 + len(rows)] = src[..., 0]
             map_y[row0 : row0 + len(rows)] = src[..., 1]
         return map_x, map_y
