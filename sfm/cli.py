@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sfm.inputs import InputError, read_known_cameras
+from sfm.inputs import InputError, read_known_cameras, read_model
 
 log = logging.getLogger("sfm")
 
@@ -92,25 +92,11 @@ def cmd_two_view(args: argparse.Namespace) -> int:
     return 0 if result.success else 1
 
 
-def _read_model(path: Path, what: str):
-    import pycolmap
-
-    if not path.is_dir():
-        raise InputError(f"{path}: no such folder ({what})")
-    names = {p.name for p in path.iterdir()}
-    if not ({"cameras.bin", "images.bin"} <= names or {"cameras.txt", "images.txt"} <= names):
-        raise InputError(f"{path}: not a COLMAP model (no cameras and images .bin or .txt) ({what})")
-    try:
-        return pycolmap.Reconstruction(str(path))
-    except Exception as exc:  # pycolmap raises its own error types for broken files
-        raise InputError(f"{path}: cannot read the COLMAP model ({what}): {exc}") from None
-
-
 def cmd_evaluate(args: argparse.Namespace) -> int:
     from sfm.evaluation import evaluate_reconstruction
 
-    model = _read_model(args.model, "model")
-    gt = _read_model(args.gt, "ground truth")
+    model = read_model(args.model, "model")
+    gt = read_model(args.gt, "ground truth")
     try:
         result = evaluate_reconstruction(model, gt)
     except ValueError as exc:

@@ -137,3 +137,20 @@ def prepare_output_folder(folder: str | Path) -> Path:
     except OSError as exc:
         raise InputError(f"{folder}: cannot write in the output folder ({exc.strerror or exc})") from None
     return folder
+
+
+def read_model(path: str | Path, what: str = "model"):
+    """The ``pycolmap.Reconstruction`` in the folder ``path`` (binary or text), errors as
+    :class:`InputError` naming the folder and ``what`` it was meant to be."""
+    import pycolmap
+
+    path = Path(path)
+    if not path.is_dir():
+        raise InputError(f"{path}: no such folder ({what})")
+    names = {p.name for p in path.iterdir()}
+    if not ({"cameras.bin", "images.bin"} <= names or {"cameras.txt", "images.txt"} <= names):
+        raise InputError(f"{path}: not a COLMAP model (no cameras and images .bin or .txt) ({what})")
+    try:
+        return pycolmap.Reconstruction(str(path))
+    except Exception as exc:  # pycolmap raises its own error types for broken files
+        raise InputError(f"{path}: cannot read the COLMAP model ({what}): {exc}") from None

@@ -35,7 +35,7 @@ from tqdm import tqdm
 
 from sfm.bundle.colmap_io import from_pycolmap
 from sfm.geometry.camera import Camera
-from sfm.inputs import InputError, prepare_output_folder
+from sfm.inputs import InputError, prepare_output_folder, read_model
 from sfm.io_utils import atomic_path
 from sfm.outputs import to_colmap_model
 from sfm.validation import at_least
@@ -126,20 +126,6 @@ def undistorted_camera(camera: Camera) -> Camera:
     return Camera.pinhole(fx, fy, cx, cy, camera.width, camera.height, camera.camera_id)
 
 
-def _read_model(model_dir: Path):
-    import pycolmap
-
-    if not model_dir.is_dir():
-        raise InputError(f"{model_dir}: no such folder (model)")
-    names = {p.name for p in model_dir.iterdir()}
-    if not ({"cameras.bin", "images.bin"} <= names or {"cameras.txt", "images.txt"} <= names):
-        raise InputError(f"{model_dir}: not a COLMAP model (no cameras and images .bin or .txt)")
-    try:
-        return pycolmap.Reconstruction(str(model_dir))
-    except Exception as exc:  # pycolmap raises its own error types for broken files
-        raise InputError(f"{model_dir}: cannot read the COLMAP model: {exc}") from None
-
-
 def _write_image(path: Path, rgb: np.ndarray, jpeg_quality: int) -> None:
     params = [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality] if path.suffix.lower() in (".jpg", ".jpeg") else []
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -162,7 +148,7 @@ def undistort_model(model_dir: str | Path, images_dir: str | Path, out_dir: str 
     options = UndistortOptions() if options is None else options
     t0 = time.perf_counter()
     model_dir, images_dir, out = Path(model_dir), Path(images_dir), Path(out_dir)
-    rec = _read_model(model_dir)
+    rec = read_model(model_dir)
     if not images_dir.is_dir():
         raise InputError(f"{images_dir}: no such folder (images)")
     try:
