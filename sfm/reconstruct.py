@@ -116,6 +116,14 @@ class ReconstructOptions:
         the observations' standard deviations)
     final_outlier_threshold : observations beyond this many robust standard deviations are removed
     covariances : compute the covariances of poses and points in the final adjustment
+    second_pass : without known intrinsics (no ``camera_file``): where the first pass leaves images
+        out or the sequence in several models, and the focal length the largest model refined
+        differs from the initial guess (EXIF, or 1.2 times the larger image side) by more than
+        ``second_pass_min_change`` (relative), match and orient the pairs again starting from the
+        refined intrinsics (a wrong focal length makes the essential matrix fit worse, so that GRIC
+        may take a pair for a planar scene); the pass that orients more images in its largest
+        model (then in all) is kept, both are summarized in the report (``second_pass``)
+    second_pass_min_change : see ``second_pass`` (0.02: 2 %)
     progress : show progress bars (on stderr)
     """
 
@@ -135,10 +143,13 @@ class ReconstructOptions:
     final_loss_scale: float = 2.0
     final_outlier_threshold: float = 4.0
     covariances: bool = True
+    second_pass: bool = True
+    second_pass_min_change: float = 0.02
     progress: bool = True
 
     def __post_init__(self) -> None:
         at_least("workers", self.workers, 1)
+        at_least("second_pass_min_change", self.second_pass_min_change, 0.0)
         at_least("neighbours", self.neighbours, 1)
         at_least("reverse_below", self.reverse_below, 0)
         at_least("reverse_margin", self.reverse_margin, 0.0)
@@ -511,43 +522,74 @@ def _reconstruct(images_dir: str | Path, out_dir: str | Path, camera_file: str |
             listed = set(pairs)
             pairs += [p for p in ring_pairs(n, options.neighbours) if p not in listed]
 
-        with _Stage(report, "pairs") as st:
-            tasks = [(refs[i], refs[j], cameras[i], cameras[j], options.pairs, (options.seed, i, j)) for i, j in pairs]
-            results = _map(pool, _match_task, tasks, "pairs", options.progress)
-            matches: dict[tuple[int, int], PairMatches] = dict(zip(pairs, results))
-            st["pairs"] = {f"{names[i]}|{names[j]}": _pair_entry(m, decision=m.two_view.decision if m.two_view else None,
-                                                                 gric=m.two_view.gric if m.two_view else None)
-                           for (i, j), m in matches.items()}
-            backward = (reverse_pairs(matches, n, options.reverse_below, options.sequence.triplet, options.reverse_margin)
-                        if options.reverse_below > 0 else [])
-            tasks = [(refs[j], refs[i], cameras[j], cameras[i], options.pairs, (options.seed, j, i),
-                      PairSeed.reversed(matches[(i, j)])) for i, j in backward]
-            t0 = time.perf_counter()
-            reverse = dict(zip(backward, _map(pool, _match_task, tasks, "reverse pairs", options.progress)))
-            st["reverse"] = {f"{names[j]}|{names[i]}": _pair_entry(m, forward=len(matches[(i, j)]))
-                             for (i, j), m in reverse.items()}
-            st["seconds_reverse"] = round(time.perf_counter() - t0, 3)
-        with _Stage(report, "orientation") as st:
-            sequence_matches = from_pair_matches(matches, cameras, reverse=reverse)
-            sequence = orient_sequence(sequence_matches, options.sequence, pool)
-            st.update(sequence.report)
-        with _Stage(report, "densify") as st:
-            blocks = []
-            st["models"] = []
-            for block in sorted(sequence.blocks, key=lambda b: -b.n_images):
-                dense, rep = densify_block(block, sequence_matches, options.densify)
-                blocks.append(dense)
-                st["models"].append({"images": [names[int(v)] for v in block.images], **rep})
-        with _Stage(report, "final_adjustment") as st:
-            finals = []
-            for block in blocks:
-                problem, rep = final_adjustment(block, cam_report["refined"], options)
-                colors = point_colors(problem, [images[int(v)].color for v in block.images])
-                finals.append((block, problem, colors, rep))
-            st["models"] = [{"images": [names[int(v)] for v in b.images], **r} for b, _, _, r in finals]
-        oriented = {int(v) for b, _, _, _ in finals for v in b.images}
-        report["not_oriented"] = {names[v]: _why_not(v, sequence.report, matches, names) for v in range(len(names))
-                                  if v not in oriented}
+        def orient(cams: list[Camera]) -> dict:
+            """Pairs, orientation, densification and final adjustment with the intrinsics ``cams``."""
+            run: dict = {"stages": {}, "t0": time.perf_counter()}
+            with _Stage(run, "pairs") as st:
+                tasks = [(refs[i], refs[j], cams[i], cams[j], options.pairs, (options.seed, i, j)) for i, j in pairs]
+                results = _map(pool, _match_task, tasks, "pairs", options.progress)
+                matches: dict[tuple[int, int], PairMatches] = dict(zip(pairs, results))
+                st["pairs"] = {f"{names[i]}|{names[j]}": _pair_entry(m, decision=m.two_view.decision if m.two_view else None,
+                                                                     gric=m.two_view.gric if m.two_view else None)
+                               for (i, j), m in matches.items()}
+                backward = (reverse_pairs(matches, n, options.reverse_below, options.sequence.triplet,
+                                          options.reverse_margin) if options.reverse_below > 0 else [])
+                tasks = [(refs[j], refs[i], cams[j], cams[i], options.pairs, (options.seed, j, i),
+                          PairSeed.reversed(matches[(i, j)])) for i, j in backward]
+                t0 = time.perf_counter()
+                reverse = dict(zip(backward, _map(pool, _match_task, tasks, "reverse pairs", options.progress)))
+                st["reverse"] = {f"{names[j]}|{names[i]}": _pair_entry(m, forward=len(matches[(i, j)]))
+                                 for (i, j), m in reverse.items()}
+                st["seconds_reverse"] = round(time.perf_counter() - t0, 3)
+            with _Stage(run, "orientation") as st:
+                sequence_matches = from_pair_matches(matches, cams, reverse=reverse)
+                sequence = orient_sequence(sequence_matches, options.sequence, pool)
+                st.update(sequence.report)
+            with _Stage(run, "densify") as st:
+                blocks = []
+                st["models"] = []
+                for block in sorted(sequence.blocks, key=lambda b: -b.n_images):
+                    dense, rep = densify_block(block, sequence_matches, options.densify)
+                    blocks.append(dense)
+                    st["models"].append({"images": [names[int(v)] for v in block.images], **rep})
+            with _Stage(run, "final_adjustment") as st:
+                finals = []
+                for block in blocks:
+                    problem, rep = final_adjustment(block, cam_report["refined"], options)
+                    colors = point_colors(problem, [images[int(v)].color for v in block.images])
+                    finals.append((block, problem, colors, rep))
+                st["models"] = [{"images": [names[int(v)] for v in b.images], **r} for b, _, _, r in finals]
+            oriented = {int(v) for b, _, _, _ in finals for v in b.images}
+            run["finals"] = finals
+            run["not_oriented"] = {names[v]: _why_not(v, sequence.report, matches, names) for v in range(n)
+                                   if v not in oriented}
+            run["seconds"] = round(time.perf_counter() - run.pop("t0"), 3)
+            return run
+
+        run = orient(cameras)
+        refined = _refined_cameras(cameras, run["finals"]) if cam_report["refined"] else {}
+        if options.second_pass and (run["not_oriented"] or len(run["finals"]) > 1) and any(
+                abs(new.focal[0] / old.focal[0] - 1.0) > options.second_pass_min_change for old, new in refined.values()):
+            # the first pass's intrinsics were a guess, and it left images out: again with its refined ones
+            first = run
+            log.info("second pass with the refined intrinsics of the largest model (first pass: models %s, %d not oriented)",
+                     [len(b.images) for b, _, _, _ in first["finals"]], len(first["not_oriented"]))
+            swap = {id(old): new for old, new in refined.values()}
+            run = orient([swap.get(id(c), c) for c in cameras])
+            kept = "second" if _coverage(run) >= _coverage(first) else "first"
+            report["second_pass"] = {
+                "why": "intrinsics not given; the first pass left images out or split the sequence",
+                "cameras": {int(old.camera_id): {"initial_focal": float(old.focal[0]), "refined_focal": float(new.focal[0])}
+                            for old, new in refined.values()},
+                **{name: {"models": [[names[int(v)] for v in b.images] for b, _, _, _ in r["finals"]],
+                          "not_oriented": list(r["not_oriented"]), "seconds": r["seconds"]}
+                   for name, r in (("first", first), ("second", run))},
+                "kept": kept, "stages_not_kept": (run if kept == "first" else first)["stages"]}
+            if kept == "first":
+                run = first
+        report["stages"].update(run["stages"])
+        finals = run["finals"]
+        report["not_oriented"] = run["not_oriented"]
         report["unreadable"] = unreadable
         with _Stage(report, "outputs") as st:
             files = _write_outputs(out, finals, names, report)
@@ -562,6 +604,27 @@ def _reconstruct(images_dir: str | Path, out_dir: str | Path, camera_file: str |
         if scratch is not None:
             forget(scratch)
             shutil.rmtree(scratch, ignore_errors=True)
+
+
+def _refined_cameras(cameras: Sequence[Camera], finals: list) -> dict[int, tuple[Camera, Camera]]:
+    """``id(camera) -> (camera, refined)`` for each distinct camera object of ``cameras`` (one per
+    image) that an image of the largest model (``finals[0]``) has, refined there (same camera id)."""
+    out: dict[int, tuple[Camera, Camera]] = {}
+    if not finals:
+        return out
+    block, problem = finals[0][0], finals[0][1]
+    for k, v in enumerate(block.images):
+        old = cameras[int(v)]
+        if id(old) not in out:
+            cam = problem.cameras[int(problem.image_camera[k])]
+            out[id(old)] = (old, Camera(cam.model, cam.width, cam.height, cam.params, old.camera_id))
+    return out
+
+
+def _coverage(run: dict) -> tuple[int, int]:
+    """How well a pass did: images in its largest model, then images oriented in all."""
+    sizes = [len(b.images) for b, _, _, _ in run["finals"]]
+    return (max(sizes, default=0), len({int(v) for b, _, _, _ in run["finals"] for v in b.images}))
 
 
 @contextlib.contextmanager

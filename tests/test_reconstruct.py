@@ -248,3 +248,23 @@ def test_a_full_scratch_disk_is_a_clear_error(tmp_path, monkeypatch):
     with pytest.raises(InputError, match="scratch files.*No space left on device.*--scratch"):
         reconstruct(images, tmp_path / "out", CAMERA, ReconstructOptions(progress=False))
     assert not list((tmp_path / "out").iterdir())
+
+
+def test_without_intrinsics_a_second_pass_starts_from_the_refined_ones(tmp_path):
+    """No cameras.txt and no EXIF focal length: the guess, 1.2 x 1024 px, is a third too long (the
+    truth is 920 px) and the first pass leaves an image out; the second starts from the focal length
+    the first refined and orients all four images."""
+    images = _images(tmp_path, ["0002.jpg", "0003.jpg", "0004.jpg", "0005.jpg"])
+    out = tmp_path / "out"
+    assert main(["reconstruct", str(images), "-o", str(out), "-q"]) == 0
+    report = json.loads((out / "report.json").read_text())
+    second = report["second_pass"]
+    assert second["kept"] == "second" and second["second"]["not_oriented"] == []
+    assert second["first"]["not_oriented"] or len(second["first"]["models"]) > 1
+    assert second["cameras"]["1"]["initial_focal"] == pytest.approx(1228.8)
+    assert 890.0 < second["cameras"]["1"]["refined_focal"] < 950.0
+    assert set(second["stages_not_kept"]) == {"pairs", "orientation", "densify", "final_adjustment"}
+    rec = pycolmap.Reconstruction(str(out / "sparse" / "0"))
+    res = evaluate_reconstruction(rec, GT)
+    assert res["registered"] == 4 and 1e-4 < res["pos_err_median"] < 0.05
+    assert 890.0 < rec.cameras[1].params[0] < 950.0
