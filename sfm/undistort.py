@@ -161,7 +161,10 @@ def undistort_model(model_dir: str | Path, images_dir: str | Path, out_dir: str 
     for src in sources:  # all there before anything is written
         if not src.is_file():
             raise InputError(f"{src}: no such image (registered in {model_dir})")
-    targets = tuple(undistorted_camera(cam) for cam in problem.cameras)
+    try:
+        targets = tuple(undistorted_camera(cam) for cam in problem.cameras)
+    except ValueError as exc:
+        raise InputError(f"{model_dir}: {exc}") from None
     pixels = problem.pixels.copy()
     cam_of_obs = problem.image_camera[problem.image_index]
     for k, (cam, target) in enumerate(zip(problem.cameras, targets)):
