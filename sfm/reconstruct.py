@@ -524,7 +524,8 @@ def _reconstruct(images_dir: str | Path, out_dir: str | Path, camera_file: str |
 
         def orient(cams: list[Camera]) -> dict:
             """Pairs, orientation, densification and final adjustment with the intrinsics ``cams``."""
-            run: dict = {"stages": {}, "t0": time.perf_counter()}
+            t_run = time.perf_counter()
+            run: dict = {"stages": {}}
             with _Stage(run, "pairs") as st:
                 tasks = [(refs[i], refs[j], cams[i], cams[j], options.pairs, (options.seed, i, j)) for i, j in pairs]
                 results = _map(pool, _match_task, tasks, "pairs", options.progress)
@@ -563,7 +564,7 @@ def _reconstruct(images_dir: str | Path, out_dir: str | Path, camera_file: str |
             run["finals"] = finals
             run["not_oriented"] = {names[v]: _why_not(v, sequence.report, matches, names) for v in range(n)
                                    if v not in oriented}
-            run["seconds"] = round(time.perf_counter() - run.pop("t0"), 3)
+            run["seconds"] = round(time.perf_counter() - t_run, 3)
             return run
 
         run = orient(cameras)
