@@ -84,6 +84,13 @@ products are the same as those of a points-first layout (the same bits). NMS is 
 On a 3072 x 2048 image the pyramid, the noise estimate and the six levels take about 0.7 s on
 one core (the previous float64 implementation 4.6 s).
 
+Memory: the full-image work (the float32 grey values, the gradients, the tensor, ``w`` and its
+NMS) runs in bands of rows of about :data:`IMAGE_BAND_PIXELS` pixels, each with the filters'
+reach of real rows beyond it, so the results are those of the whole image bit for bit; only the
+zero-padded interleaved gradients (8 bytes per pixel) are as large as the image. On an
+8192 x 6144 image, :func:`matching.pairs.prepare_image` (with the banded pyramid) peaks at 620 MB
+of anonymous memory instead of 1990 MB, in 3.9 to 4.6 s instead of 5.8 to 6.0 s (busy machine).
+
 :func:`detect_pyramid` adapts the scales to small levels (:meth:`FoerstnerOptions.for_level`):
 the number of local maxima of ``w`` falls with ``sigma_i^2``, so a 96 x 64 level with
 ``sigma_i = 2`` has only about 35 of them (13 points on fountain-P11); with ``sigma_i`` about
@@ -155,6 +162,10 @@ _ALIASED_COLUMNS = 512
 _EXTRA_COLUMNS = 8
 #: Pixels per band of rows of the full-image arithmetic of :func:`_w_map` (its temporaries stay in the cache).
 _BAND_ELEMENTS = 1 << 18
+#: Pixels per band of rows of :func:`_level_gradients` and :func:`_candidates`: the grey values in float32,
+#: the structure tensor, ``w`` and its dilation exist for one band at a time, not for the whole image (a
+#: 50-Mpixel level 0 would need 200 MB for each of them).
+IMAGE_BAND_PIXELS = 1 << 21
 #: Estimates closer than this are one point (two maxima that converged to the same junction), pixels.
 DUPLICATE_DISTANCE = 0.5
 
@@ -594,10 +605,18 @@ def _nms_kernel(radius: int) -> tuple[np.ndarray, np.ndarray]:
     return full.astype(np.uint8), np.stack([oy[earlier], ox[earlier]], -1)
 
 
-def _maxima(w: np.ndarray, radius: int, w_min: float, border: int) -> tuple[np.ndarray, np.ndarray]:
+def _maxima(w: np.ndarray, radius: int, w_min: float, border: int, *, first_row: int = 0, height: int | None = None,
+            rows: tuple[int, int] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Rows and columns (raster order) of the pixels at least ``border`` from the edge with ``w >= w_min``,
-    ``w > 0``, and the largest ``w`` in their disk of ``radius`` (of equal ones the first in raster order)."""
-    height, width = w.shape
+    ``w > 0``, and the largest ``w`` in their disk of ``radius`` (of equal ones the first in raster order).
+
+    ``w`` may be a band of rows of the map (:func:`_candidates`): its row 0 is row ``first_row`` of a
+    map of ``height`` rows, and only its rows ``rows = (lo, hi)`` are searched, which must have ``radius``
+    rows of the map on either side within the band (or the map's edge); rows are those of ``w``.
+    """
+    band_height, width = w.shape
+    height = band_height if height is None else height
+    lo, hi = (0, band_height) if rows is None else rows
     empty = np.zeros(0, dtype=np.int64)
     if 2 * border >= min(height, width):
         return empty, empty
@@ -608,8 +627,11 @@ def _maxima(w: np.ndarray, radius: int, w_min: float, border: int) -> tuple[np.n
     threshold = max(w.dtype.type(w_min), np.finfo(w.dtype).smallest_subnormal)
     np.maximum(largest, threshold, out=largest)
     mask = w >= largest
+    # the searched rows, at least border from the map's top and bottom edge
+    top, bottom = max(lo, border - first_row, 0), min(hi, height - border - first_row)
+    mask[:top], mask[max(top, bottom):] = False, False
     if border:
-        mask[:border], mask[-border:], mask[:, :border], mask[:, -border:] = False, False, False, False
+        mask[:, :border], mask[:, -border:] = False, False
     index = np.flatnonzero(mask)
     rows, cols = np.divmod(index, width)
     # a plateau: drop a pixel with an equal neighbour before it (the dilation makes no neighbour larger);
@@ -620,8 +642,8 @@ def _maxima(w: np.ndarray, radius: int, w_min: float, border: int) -> tuple[np.n
         tied = flat[(earlier[:, 0] * width + earlier[:, 1])[:, None] + index] == value
     else:
         ny, nx = earlier[:, 0, None] + rows, earlier[:, 1, None] + cols
-        inside = (ny >= 0) & (ny < height) & (nx >= 0) & (nx < width)
-        tied = inside & (w[np.clip(ny, 0, height - 1), np.clip(nx, 0, width - 1)] == value)
+        inside = (ny >= 0) & (ny < band_height) & (nx >= 0) & (nx < width)
+        tied = inside & (w[np.clip(ny, 0, band_height - 1), np.clip(nx, 0, width - 1)] == value)
     first = ~tied.any(axis=0)
     return rows[first], cols[first]
 
@@ -663,6 +685,12 @@ class _Gradients:
         o = self.pad - half
         return windows[centers[:, 1] + o, centers[:, 0] + o].reshape(len(centers), size * size)
 
+    def image(self) -> tuple[np.ndarray, np.ndarray]:
+        """``gx`` and ``gy`` (H, W) of the image, strided views of :attr:`pairs` without the padding."""
+        p = self.pad
+        inner = self.pairs[p : self.pairs.shape[0] - p, p : self.pairs.shape[1] - p]
+        return inner[..., 0], inner[..., 1]
+
     def split(self, packed: np.ndarray) -> np.ndarray:
         """Packed pairs ``(...)`` (C-contiguous) as a view ``(..., 2)`` of ``gx`` and ``gy``."""
         return packed.view(self.pairs.dtype).reshape(packed.shape + (2,))
@@ -683,6 +711,40 @@ class _Gradients:
         both = self.split(self.gather_rows(centers, half))
         dtype = self.dtype if dtype is None else dtype
         return both[..., 0].T.astype(dtype, order="C"), both[..., 1].T.astype(dtype, order="C")
+
+
+def _level_gradients(gray: np.ndarray, sigma_d: float, pad: int) -> _Gradients:
+    """The float32 gradients of a grey image (:func:`_gradients_into` of ``gray`` in float32), zero-padded
+    by ``pad`` and interleaved, computed in bands of rows of about :data:`IMAGE_BAND_PIXELS` pixels.
+
+    The same values as :func:`_padded_gradients` of the gradients of the whole image, bit for bit: a
+    band is filtered from the filter's reach of real rows beyond it (the rows within that reach of the
+    image's edge are zeroed, as are the columns), and only the padded array is as large as the image
+    (no float32 copy of the image and no separate gradient images beside it).
+    """
+    height, width = gray.shape
+    step = max(1, IMAGE_BAND_PIXELS // max(1, width))
+    if step >= height:  # one band: the whole image, as it always was
+        gray32 = gray.astype(np.float32)
+        gx, gy = np.empty_like(gray32), np.empty_like(gray32)
+        _gradients_into(gray32, sigma_d, gx, gy)
+        del gray32
+        return _padded_gradients(gx, gy, pad)
+    pairs = np.empty((height + 2 * pad, width + 2 * pad, 2), dtype=np.float32)
+    pairs[:pad], pairs[height + pad :], pairs[:, :pad], pairs[:, width + pad :] = 0.0, 0.0, 0.0, 0.0
+    smooth, deriv = gaussian_kernels(sigma_d)
+    reach = _kernel_radius(sigma_d)
+    for r0 in range(0, height, step):
+        r1 = min(height, r0 + step)
+        a, b = max(0, r0 - reach), min(height, r1 + reach)
+        band = gray[a:b].astype(np.float32)
+        gx = cv2.sepFilter2D(band, cv2.CV_32F, deriv, smooth, borderType=cv2.BORDER_REFLECT_101)
+        gy = cv2.sepFilter2D(band, cv2.CV_32F, smooth, deriv, borderType=cv2.BORDER_REFLECT_101)
+        cv2.merge([gx[r0 - a : r1 - a], gy[r0 - a : r1 - a]], dst=pairs[pad + r0 : pad + r1, pad : pad + width])
+    r = min(reach, (min(gray.shape) + 1) // 2)
+    inner = pairs[pad : pad + height, pad : pad + width]
+    inner[:r], inner[-r:], inner[:, :r], inner[:, -r:] = 0.0, 0.0, 0.0, 0.0
+    return _Gradients(pairs, pad)
 
 
 def _padded_gradients(gx: np.ndarray, gy: np.ndarray, pad: int) -> _Gradients:
@@ -1103,13 +1165,8 @@ def _detect(checked: tuple[np.ndarray, float, float], options: FoerstnerOptions,
     sigma_n = max(_estimate_noise(arr) if noise_sigma is None else noise_sigma, options.noise_floor)
     w_min = options.precision_factor * noise_w(sigma_n, options.sigma_d, noise_kernel)
 
-    gray32 = arr.astype(np.float32)
-    gx, gy = np.empty_like(gray32), np.empty_like(gray32)
-    _gradients_into(gray32, options.sigma_d, gx, gy)
-    del gray32
-    rows, cols, w, q = _candidates(gx, gy, w_min, options)
-    grads = _padded_gradients(gx, gy, _patch_reach(options))
-    del gx, gy
+    grads = _level_gradients(arr, options.sigma_d, _patch_reach(options))
+    rows, cols, w, q = _candidates(*grads.image(), w_min, options)
     if len(rows) == 0:
         log.info(
             "foerstner: level %d (%d x %d px): no maximum passes q >= %.2f and w >= %.3g (noise %.3g)",
@@ -1130,14 +1187,31 @@ def _detect(checked: tuple[np.ndarray, float, float], options: FoerstnerOptions,
 def _candidates(gx: np.ndarray, gy: np.ndarray, w_min: float, options: FoerstnerOptions) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Rows, columns, ``w`` and ``q`` of the maxima passing the thresholds and the border, strongest first.
 
-    The maps are computed in the dtype of the gradients ``gx``, ``gy`` (H, W) (float32); ``w`` and
-    ``q`` of the candidates are returned as float64.
+    The maps are computed in the dtype of the gradients ``gx``, ``gy`` (H, W) (float32; they may be
+    strided views, as :meth:`_Gradients.image`); ``w`` and ``q`` of the candidates are returned as
+    float64. In bands of rows of about :data:`IMAGE_BAND_PIXELS` pixels: each band's tensor is
+    blurred from the integration window's reach of real rows beyond the rows of ``w`` it needs, and
+    those hold the NMS radius beyond the band's own rows, so every value is the one the whole image
+    gives (bit for bit: the filters compute each pixel from the same neighbours the same way), and the
+    maxima come out in raster order as from the whole map.
     """
-    nxx, nxy, nyy = _tensor(gx, gy, options.sigma_i)
-    w_map = _w_map(nxx, nxy, nyy)
-    rows, cols = _maxima(w_map, options.nms_radius, w_min, options.effective_border)
-    w = w_map[rows, cols].astype(np.float64)
-    q = _roundness(*(n[rows, cols].astype(np.float64) for n in (nxx, nxy, nyy)))
+    height, width = gx.shape
+    reach_i, radius = _kernel_radius(options.sigma_i), options.nms_radius
+    step = max(1, IMAGE_BAND_PIXELS // max(1, width))
+    found: list[tuple[np.ndarray, ...]] = []
+    for r0 in range(0, height, step):
+        r1 = min(height, r0 + step)
+        wa, wb = max(0, r0 - radius), min(height, r1 + radius)  # rows of w the band's maxima need
+        ta, tb = max(0, wa - reach_i), min(height, wb + reach_i)  # rows of gradients their tensor needs
+        nxx, nxy, nyy = (n[wa - ta : wb - ta] for n in _tensor(gx[ta:tb], gy[ta:tb], options.sigma_i))
+        w_map = _w_map(nxx, nxy, nyy)
+        rows, cols = _maxima(w_map, radius, w_min, options.effective_border, first_row=wa, height=height,
+                             rows=(r0 - wa, r1 - wa))
+        w = w_map[rows, cols].astype(np.float64)
+        q = _roundness(*(n[rows, cols].astype(np.float64) for n in (nxx, nxy, nyy)))
+        found.append((rows + wa, cols, w, q))
+        del nxx, nxy, nyy, w_map
+    rows, cols, w, q = (np.concatenate(parts) for parts in zip(*found))
     passing = q >= options.q_min
     rows, cols, w, q = rows[passing], cols[passing], w[passing], q[passing]
     order = np.argsort(-w, kind="stable")

@@ -112,14 +112,47 @@ def _gaussian_size(sigma: float) -> tuple[float, int]:
     return sigma_gauss, (2 * int(math.ceil(3.0 * sigma_gauss)) + 1 if sigma_gauss > 0.0 else 0)
 
 
+#: Pixels per band of rows of :func:`_halve` (a band's blurred rows are a temporary, not the whole level).
+_BAND_PIXELS = 1 << 21
+
+
 def _halve(image: np.ndarray, sigma: float) -> np.ndarray:
-    """Gaussian low-pass then the mean of each 2 x 2 block (total filter std ``sigma``)."""
+    """Gaussian low-pass then the mean of each 2 x 2 block (total filter std ``sigma``).
+
+    Computed in bands of about :data:`_BAND_PIXELS` pixels of ``image``: each band of output rows
+    blurs its input rows with the filter's reach of real rows on either side (the image's own edge
+    is reflected as for the whole image), so the result is the same bit for bit as blurring the
+    whole image, without a blurred copy of it (a 50-Mpixel float64 level 0 would need 400 MB).
+    """
     sigma_gauss, size = _gaussian_size(sigma)
-    if size:
-        image = cv2.GaussianBlur(image, (size, size), sigma_gauss, sigmaY=sigma_gauss, borderType=cv2.BORDER_REFLECT_101)
-    h, w = image.shape[0] // 2, image.shape[1] // 2
-    # an exact halving with INTER_AREA is the mean of each 2 x 2 block
-    return cv2.resize(image[: 2 * h, : 2 * w], (w, h), interpolation=cv2.INTER_AREA)
+    height, width = image.shape
+    h, w = height // 2, width // 2
+    out = np.empty((h, w), dtype=image.dtype)
+    reach = size // 2
+    rows = max(1, _BAND_PIXELS // max(1, 2 * width))  # output rows per band
+    for i0 in range(0, h, rows):
+        i1 = min(h, i0 + rows)
+        lo, hi = 2 * i0, 2 * i1  # the input rows of the band's blocks
+        a, b = (max(0, lo - reach), min(height, hi + reach)) if size else (lo, hi)
+        band = image[a:b]
+        if size:
+            band = cv2.GaussianBlur(np.ascontiguousarray(band), (size, size), sigma_gauss, sigmaY=sigma_gauss,
+                                    borderType=cv2.BORDER_REFLECT_101)
+        # an exact halving with INTER_AREA is the mean of each 2 x 2 block
+        out[i0:i1] = cv2.resize(np.ascontiguousarray(band[lo - a : hi - a, : 2 * w]), (w, i1 - i0),
+                                interpolation=cv2.INTER_AREA)
+    return out
+
+
+def _read_only(arr: np.ndarray) -> bool:
+    """Whether no one can write the memory of ``arr``: it and every array it is a view of are read-only
+    (a read-only memory map ends the chain in an ``mmap``, which is not an ndarray)."""
+    a = arr
+    while isinstance(a, np.ndarray):
+        if a.flags.writeable:
+            return False
+        a = a.base
+    return True
 
 
 def build_pyramid(gray: np.ndarray, *, top_size: float = DEFAULT_TOP_SIZE, sigma: float = DEFAULT_SIGMA) -> Pyramid:
@@ -133,7 +166,9 @@ def build_pyramid(gray: np.ndarray, *, top_size: float = DEFAULT_TOP_SIZE, sigma
 
     Returns
     -------
-    Pyramid with ``levels[0]`` a (read-only) float64 copy of ``gray``.
+    Pyramid with ``levels[0]`` a (read-only) float64 copy of ``gray``, or ``gray`` itself where
+    it is a read-only C-contiguous float64 array already (a decoded :class:`matching.image_io.Image` or a
+    memory-mapped file of :mod:`sfm.feature_store`: no copy of a full-resolution image).
 
     Raises
     ------
@@ -143,8 +178,10 @@ def build_pyramid(gray: np.ndarray, *, top_size: float = DEFAULT_TOP_SIZE, sigma
     arr = np.asarray(gray)
     if arr.ndim != 2:
         raise ValueError(f"gray: expected a 2-D (H, W) array, got shape {arr.shape}")
-    arr = np.array(arr, dtype=np.float64)
-    if not np.isfinite(arr).all():
+    if arr.dtype != np.float64 or not arr.flags.c_contiguous or not _read_only(arr):
+        arr = np.array(arr, dtype=np.float64)
+    # NaN propagates into the min, an infinity is the min or the max (no full-size mask)
+    if arr.size and not (math.isfinite(arr.min()) and math.isfinite(arr.max())):
         raise ValueError("gray: has NaN or infinite values")
     sigma = positive("sigma", sigma)
     if sigma < math.sqrt(_BOX_VARIANCE):

@@ -24,6 +24,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import sys
 from pathlib import Path
 
@@ -100,7 +101,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     try:
         result = evaluate_reconstruction(model, gt)
     except ValueError as exc:
-        raise InputError(f"{args.model}: {exc}") from None
+        raise InputError(f"{args.model}: {str(exc).removeprefix('model: ')} ({args.gt})") from None
     if not args.per_image:
         result.pop("per_image")
     print(json.dumps({"model": str(args.model), "gt": str(args.gt), **result}))
@@ -108,30 +109,33 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 def cmd_reconstruct(args: argparse.Namespace) -> int:
-    from sfm.inputs import prepare_output_folder
+    from sfm.duplicates import DuplicateOptions
+    from sfm.inputs import list_images, prepare_output_folder
     from sfm.reconstruct import ReconstructOptions, reconstruct
 
     try:
-        options = ReconstructOptions(workers=args.workers, seed=args.seed, order=args.order, progress=not args.quiet)
+        options = ReconstructOptions(workers=args.workers, seed=args.seed, order=args.order, progress=not args.quiet,
+                                     duplicates=DuplicateOptions(enabled=not args.keep_duplicates))
     except ValueError as exc:
         raise InputError(f"option {exc}") from None
+    list_images(args.images)  # a missing or empty image folder is an error before OUT is made
     out = args.out
     handler = None
     try:
         prepare_output_folder(out)
-        log_tmp = out / ".reconstruct.log.tmp"
+        log_tmp = out / f".reconstruct.log.tmp-{os.getpid()}"
         handler = logging.FileHandler(log_tmp, mode="w", encoding="utf-8")
         handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
         handler.setLevel(logging.DEBUG)
         log.addHandler(handler)
-        log.setLevel(logging.DEBUG)
-        result = reconstruct(args.images, out, args.camera, options, scratch_dir=args.scratch)
+        result = reconstruct(args.images, out, args.camera, options, scratch_dir=args.scratch,
+                             camera_list=args.camera_list)
     finally:
         if handler is not None:
             log.removeHandler(handler)
             handler.close()
-            if (out / ".reconstruct.log.tmp").exists():
-                (out / ".reconstruct.log.tmp").replace(out / "reconstruct.log")
+            if log_tmp.exists():
+                log_tmp.replace(out / "reconstruct.log")
     models = result.report["stages"]["final_adjustment"]["models"]
     summary = {"out": str(out), "models": [len(m["images"]) for m in models],
                "images": len(result.image_names), "not_oriented": result.report["not_oriented"],
@@ -186,7 +190,11 @@ def build_parser() -> argparse.ArgumentParser:
     rc = sub.add_parser("reconstruct", help="orient an ordered folder of photographs (COLMAP model, PLY, report)")
     rc.add_argument("images", type=Path, help="folder of images (a sequence, in file-name order or not: see --order)")
     rc.add_argument("-o", "--out", type=Path, required=True, help="output folder")
-    rc.add_argument("--camera", type=Path, help="COLMAP cameras.txt with the known intrinsics (held fixed)")
+    rc.add_argument("--camera", type=Path, help="COLMAP cameras.txt with the known intrinsics (held fixed); "
+                                                "with several cameras each image gets the one of its size")
+    rc.add_argument("--camera-list", type=Path, default=None,
+                    help="image-to-camera list for --camera, one 'IMAGE_NAME CAMERA_ID' per line (needed where "
+                         "several cameras have an image's size)")
     rc.add_argument("--workers", type=int, default=1, help="processes for independent work (default 1)")
     rc.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     rc.add_argument("--order", choices=("name", "overlap", "auto"), default="auto",
@@ -195,6 +203,9 @@ def build_parser() -> argparse.ArgumentParser:
     rc.add_argument("--scratch", type=Path, default=None,
                     help="folder for the decoded images and their features during the run (a hidden folder "
                          "inside it, removed at the end; about 80 MB per 6-Mpixel image; default OUT_DIR)")
+    rc.add_argument("--keep-duplicates", action="store_true",
+                    help="orient identical files and frames taken from the same place too (by default one of "
+                         "each group is kept, the others are listed in the report)")
     rc.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     rc.set_defaults(func=cmd_reconstruct)
     ud = sub.add_parser("undistort", help="the images and the model with pinhole cameras (for dense matching, "
@@ -233,14 +244,23 @@ def main(argv: list[str] | None = None) -> int:
     console.setLevel(logging.DEBUG if args.verbose else logging.INFO)
     console.setFormatter(logging.Formatter("%(levelname)s %(name)s: %(message)s"))
     log.addHandler(console)
+    level = log.level
     log.setLevel(logging.DEBUG)
+    from sfm.processes import Terminated, interruption, signals_as_exceptions
+
     try:
-        return args.func(args)
+        with signals_as_exceptions():  # SIGTERM as an exception: the finally blocks clean up
+            return args.func(args)
     except InputError as exc:
         print(f"sfm: error: {exc}", file=sys.stderr)
         return 2
+    except (KeyboardInterrupt, Terminated) as exc:  # the workers and the scratch folder are gone by now
+        what, code = interruption(exc)
+        print(f"sfm: interrupted ({what})", file=sys.stderr)
+        return code
     finally:
         log.removeHandler(console)
+        log.setLevel(level)  # as the caller had it (a program or a test calling main() again)
 
 
 if __name__ == "__main__":

@@ -36,7 +36,7 @@ from pathlib import Path
 from typing import Iterator, Sequence
 
 from sfm.geometry.camera import Camera
-from sfm.inputs import list_images
+from sfm.inputs import list_images, natural_key
 from sfm.outputs import write_report
 from sfm.validation import at_least
 
@@ -208,7 +208,8 @@ def colmap_reconstruct(images_dir: str | Path, out_dir: str | Path, camera: Came
     images_dir, out = Path(images_dir), Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     _clear(out)
-    names = sorted(image_names) if image_names is not None else [p.name for p in list_images(images_dir).images]
+    names = (sorted(image_names, key=natural_key) if image_names is not None
+             else [p.name for p in list_images(images_dir).images])
     exhaustive = len(names) <= options.exhaustive_max_images
     database = out / "database.db"
 

@@ -568,6 +568,9 @@ def compare(images_dir: str | Path, out_dir: str | Path, camera_file: str | Path
     camera = None
     if camera_path is not None:
         cams = read_known_cameras(camera_path)
+        if len(cams) > 1:  # the COLMAP run shares one camera among all images
+            raise InputError(f"{camera_path}: {len(cams)} cameras; sfm compare takes one camera shared by all "
+                             f"images (sfm reconstruct takes several, by image size or --camera-list)")
         camera = cams[min(cams)]
         if ours_dir is None or colmap_dir is None:
             _check_camera(camera, camera_path, listing.images)

@@ -14,10 +14,46 @@ from pathlib import Path
 from typing import Iterator
 
 
-def _umask() -> int:
-    mask = os.umask(0)
+def _proc_umask() -> int | None:
+    """The process umask from the ``Umask:`` line of ``/proc/self/status`` (Linux 4.7 and later),
+    read without changing it; None where there is no such line."""
+    try:
+        with open("/proc/self/status", encoding="ascii", errors="replace") as fh:
+            for line in fh:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError, IndexError):
+        pass
+    return None
+
+
+def _umask_by_setting() -> int:
+    """The umask by setting it and setting it back. Another thread creating a file in between
+    would get the temporary mask, so this is done once, at import (see :func:`_umask`); the
+    temporary mask is the strict ``0o077`` (such a file would be private, not world-writable)."""
+    mask = os.umask(0o077)
     os.umask(mask)
     return mask
+
+
+#: The umask as last read: from ``/proc`` where it can be, else at import (when no other thread
+#: of ours writes files yet).
+_UMASK = _proc_umask()
+_UMASK_FROM_PROC = _UMASK is not None
+if _UMASK is None:
+    _UMASK = _umask_by_setting()
+
+
+def _umask() -> int:
+    """The process umask, never changed to read it (threads may be writing files meanwhile, as
+    ``sfm undistort``'s do): on Linux read afresh from ``/proc/self/status`` each time, elsewhere
+    the value at import (a later ``os.umask`` call of the program is then not seen)."""
+    global _UMASK
+    if _UMASK_FROM_PROC:
+        mask = _proc_umask()
+        if mask is not None:
+            _UMASK = mask
+    return _UMASK
 
 
 @contextlib.contextmanager

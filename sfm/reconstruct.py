@@ -2,9 +2,16 @@
 
 The stages, each timed and recorded in the report:
 
-1. **Inputs** (:mod:`sfm.inputs`): the images sorted by file name, the output folder checked
-   for writing, the intrinsics from ``--camera`` (one COLMAP camera shared by all images, held
-   fixed) or per image from EXIF (shared by images of equal size and focal length, refined).
+1. **Inputs** (:mod:`sfm.inputs`): the images in natural file-name order (every other entry of the
+   folder listed with the reason it is skipped), the output folder checked for writing and locked
+   for this run (:mod:`sfm.run_folder`: leftovers of killed runs removed), the memory the run will
+   need stated (:mod:`sfm.memory`: fewer workers where it does not fit), the intrinsics from
+   ``--camera`` (COLMAP cameras, held fixed: each image gets the one of its size, or the one the
+   camera list names) or per image from EXIF (shared by images of equal size and focal length,
+   refined). Once decoded, duplicates (identical files, frames from the same place:
+   :mod:`sfm.duplicates`) are left out but one, and images the decoder found damaged are marked:
+   they stay only where the run with them orients every image in one model, else the images are
+   oriented again without them (:func:`_without_damaged`).
 2. **Features**: per image its pyramid and the Förstner points of every level
    (:func:`matching.pairs.prepare_image`).
 3. **Order** (:mod:`sfm.orientation.ordering`, ``order``): the file-name order (``"name"``),
@@ -35,7 +42,8 @@ The stages, each timed and recorded in the report:
    of poses and points.
 8. **Outputs** (:mod:`sfm.outputs`): ``sparse/0``, ``sparse/1``, ... (COLMAP binary, largest
    model first), ``points.ply`` (the points of all models, coloured), ``report.json`` and
-   ``reconstruct.log``; each file appears complete or not at all.
+   ``reconstruct.log``; each file appears complete or not at all, and the outputs replace an
+   earlier run's as one set (:func:`sfm.run_folder.publish`).
 
 Work that is independent (loading, features, pairs, triplets, links) goes through one
 ``concurrent.futures`` executor (``--workers N`` processes; a Dask ``distributed`` client's
@@ -53,10 +61,10 @@ image or the features with every task, and the images are held in memory.
 from __future__ import annotations
 
 import contextlib
+import functools
 import logging
 import multiprocessing
 import shutil
-import tempfile
 import time
 from concurrent.futures import Executor, ProcessPoolExecutor, ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
@@ -68,19 +76,24 @@ from tqdm import tqdm
 
 from matching.image_io import Image, ImageError, load_image
 from matching.pairs import FeatureOptions, ImageFeatures, PairMatches, PairOptions, PairSeed, match_pair, prepare_image
-from matching.pyramid import Pyramid
+from matching.pyramid import DEFAULT_TOP_SIZE, Pyramid, pyramid_shapes
 from sfm.bundle import BundleOptions, BundleProblem, bundle_adjust
 from sfm.bundle.covariance import center_covariance
+from sfm.duplicates import DuplicateOptions, Fingerprint, find_duplicates, fingerprint
 from sfm.feature_store import StoredFeatures, StoredImage, forget, opened, store_features, store_image
 from sfm.geometry.camera import Camera
-from sfm.inputs import InputError, check_camera_fits, initial_camera, list_images, prepare_output_folder, read_known_cameras
+from sfm.inputs import (IMAGE_SUFFIXES, InputError, assign_known_cameras, initial_camera, list_images, prepare_output_folder,
+                        read_camera_list, read_known_cameras)
 from sfm.io_utils import atomic_path
+from sfm.memory import plan_memory
 from sfm.orientation import Block, SequenceOptions, TripletOptions, from_pair_matches, orient_sequence
-from sfm.orientation.block import blas_limit, block_problem, one_blas_thread
+from sfm.orientation.block import blas_limit, block_problem
 from sfm.orientation.densify import DensifyOptions, densify_block
 from sfm.orientation.ordering import OrderOptions, check_mode, choose_order, ring_pairs
 from sfm.orientation.triplets import mutual_nearest
+from sfm.processes import end_pool, worker_init
 from sfm.outputs import point_colors, write_colmap_model, write_ply, write_report
+from sfm.run_folder import LOCK_NAME, FolderLock, new_scratch, new_staging, publish, remove_stale_scratch, remove_stale_temporaries
 from sfm.validation import at_least
 
 log = logging.getLogger("sfm")
@@ -124,6 +137,9 @@ class ReconstructOptions:
         may take a pair for a planar scene); the pass that orients more images in its largest
         model (then in all) is kept, both are summarized in the report (``second_pass``)
     second_pass_min_change : see ``second_pass`` (0.02: 2 %)
+    duplicates : which images count as duplicates of another (identical bytes, or taken from the
+        same place: :mod:`sfm.duplicates`); one of each group is kept, the others are listed in the
+        report (``duplicates``)
     progress : show progress bars (on stderr)
     """
 
@@ -145,6 +161,7 @@ class ReconstructOptions:
     covariances: bool = True
     second_pass: bool = True
     second_pass_min_change: float = 0.02
+    duplicates: DuplicateOptions = field(default_factory=DuplicateOptions)
     progress: bool = True
 
     def __post_init__(self) -> None:
@@ -155,7 +172,8 @@ class ReconstructOptions:
         at_least("reverse_margin", self.reverse_margin, 0.0)
         at_least("final_outlier_threshold", self.final_outlier_threshold, 0.0)
         check_mode(self.order)
-        for name, kind in (("sequence", SequenceOptions), ("densify", DensifyOptions), ("ordering", OrderOptions)):
+        for name, kind in (("sequence", SequenceOptions), ("densify", DensifyOptions), ("ordering", OrderOptions),
+                           ("duplicates", DuplicateOptions)):
             if not isinstance(getattr(self, name), kind):
                 raise ValueError(f"{name}: expected {kind.__name__}, got {type(getattr(self, name)).__name__}")
         BundleOptions(loss=self.final_loss, loss_scale=self.final_loss_scale)
@@ -235,14 +253,29 @@ def _attach(image: Image, detached: tuple) -> ImageFeatures:
     return ImageFeatures(Pyramid((gray, *levels), sigma), tuple(points), seconds)
 
 
-def _load_task(task: tuple) -> StoredImage | ImageError:
-    """Decode one image into the scratch store (or say why it cannot be read)."""
-    path, folder, key = task
+def _load_task(task: tuple) -> tuple[StoredImage, Fingerprint, str | None] | ImageError:
+    """Decode one image into the scratch store, with its fingerprint (:mod:`sfm.duplicates`) and
+    whether the decoder found it damaged; or say why it cannot be read."""
+    path, folder, key, duplicates, top_size = task
     try:
-        image = load_image(path)
+        image = _usable(load_image(path), top_size)
     except ImageError as exc:
         return exc
-    return store_image(folder, key, image)
+    return store_image(folder, key, image), fingerprint(path, image.gray, duplicates), _damage(image)
+
+
+def _usable(image: Image, top_size: float) -> Image:
+    """``image``, or :class:`ImageError` where it is smaller than the top pyramid level."""
+    try:
+        pyramid_shapes(image.shape, top_size=top_size)
+    except ValueError as exc:
+        raise ImageError(f"{image.path}: too small to use ({exc})") from None
+    return image
+
+
+def _damage(image: Image) -> str | None:
+    """Why the decoder found ``image`` damaged (it decoded, but its data is corrupt), else None."""
+    return image.damaged
 
 
 def _stored_features_task(task: tuple) -> StoredFeatures:
@@ -309,7 +342,7 @@ def prepare_images(images: Sequence[Image], options: FeatureOptions | None = Non
         try:
             detached = _map(pool, _features_task, [(ref, opt) for ref in refs], "features", progress)
         finally:
-            pool.shutdown()
+            end_pool(pool)  # at once on Ctrl-C or an error
             _INHERITED_IMAGES.clear()
     else:
         detached = _map(executor, _features_task, [(image, opt) for image in images], "features", progress)
@@ -317,44 +350,52 @@ def prepare_images(images: Sequence[Image], options: FeatureOptions | None = Non
 
 
 def _own_pool(workers: int, images: Sequence[Image] = ()) -> tuple[ProcessPoolExecutor, bool]:
-    """Our own pool of ``workers`` processes, BLAS at one thread in each (:func:`one_blas_thread`),
+    """Our own pool of ``workers`` processes, BLAS at one thread in each
+    (:func:`sfm.orientation.block.one_blas_thread`),
     and whether it inherits ``images``: forked after they were stored for it (True), or, where
-    processes cannot be forked, a plain pool to which the tasks carry the data (False)."""
+    processes cannot be forked, a plain pool to which the tasks carry the data (False).
+    The workers also ignore Ctrl-C and exit when this process dies (:func:`sfm.processes.worker_init`)."""
     if "fork" not in multiprocessing.get_all_start_methods():
-        return ProcessPoolExecutor(workers, initializer=one_blas_thread), False
+        return ProcessPoolExecutor(workers, initializer=worker_init), False
     _INHERITED_IMAGES[:] = images
     context = multiprocessing.get_context("fork")
-    return ProcessPoolExecutor(workers, mp_context=context, initializer=one_blas_thread), True
+    return ProcessPoolExecutor(workers, mp_context=context, initializer=worker_init), True
 
 
 def load_stored(paths: Iterable[Path], folder: Path, executor: Executor | None = None,
-                progress: bool = False) -> tuple[list[Image], list[Path], dict, list[StoredImage]]:
+                progress: bool = False, duplicates: DuplicateOptions | None = None,
+                top_size: float = DEFAULT_TOP_SIZE) -> tuple[list[Image], list[Path], dict, list[StoredImage], list[Fingerprint], dict[str, str]]:
     """The readable images of ``paths`` (in order) decoded into the scratch store ``folder``
     (through ``executor`` if given): the images mapped from their files, their paths, ``{file name:
-    why}`` of the others (logged) and the store entries."""
+    why}`` of the others (logged), the store entries, the images' fingerprints and ``{file name:
+    why}`` of those the decoder found damaged."""
     paths = list(paths)
-    loaded = _map(executor, _load_task, [(path, folder, f"{k:05d}") for k, path in enumerate(paths)], "load", progress)
-    stored, used, unreadable = _readable(paths, loaded)
-    return [entry.open() for entry in stored], used, unreadable, stored
+    tasks = [(path, folder, f"{k:05d}", duplicates, top_size) for k, path in enumerate(paths)]
+    loaded, used, unreadable = _readable(paths, _map(executor, _load_task, tasks, "load", progress))
+    damaged = {p.name: why for p, (_, _, why) in zip(used, loaded) if why}
+    return ([entry.open() for entry, _, _ in loaded], used, unreadable, [entry for entry, _, _ in loaded],
+            [fp for _, fp, _ in loaded], damaged)
 
 
-def _try_load(path: Path) -> Image | ImageError:
+def _try_load(path: Path, top_size: float = DEFAULT_TOP_SIZE) -> Image | ImageError:
     try:
-        return load_image(path)
+        return _usable(load_image(path), top_size)
     except ImageError as exc:
         return exc
 
 
-def load_images(paths: Iterable[Path], threads: int = 1) -> tuple[list[Image], list[Path], dict]:
+def load_images(paths: Iterable[Path], threads: int = 1,
+                top_size: float = DEFAULT_TOP_SIZE) -> tuple[list[Image], list[Path], dict]:
     """The readable images of ``paths`` (in order), their paths and ``{file name: why}`` of the
-    others (logged); decoded by ``threads`` threads (the decoder and the conversions release the
-    GIL: two threads load the 11 fountain images in 1.2 to 1.7 s instead of 2.0 to 3.3 s)."""
+    others (logged; also those smaller than the top pyramid level of ``top_size``); decoded by
+    ``threads`` threads."""
     paths = list(paths)
+    load = functools.partial(_try_load, top_size=top_size)
     if threads > 1 and len(paths) > 1:
         with ThreadPoolExecutor(threads) as pool:
-            loaded = list(pool.map(_try_load, paths))
+            loaded = list(pool.map(load, paths))
     else:
-        loaded = [_try_load(path) for path in paths]
+        loaded = [load(path) for path in paths]
     return _readable(paths, loaded)
 
 
@@ -373,13 +414,21 @@ def _readable(paths: Sequence[Path], loaded: Sequence) -> tuple[list, list[Path]
 
 
 def _cameras(images: Sequence[Image], paths: Sequence[Path], camera_file: Path | None,
-             known: dict[int, Camera] | None) -> tuple[list[Camera], dict]:
-    """One camera per image (shared objects where they are one camera) and how they were chosen."""
+             known: dict[int, Camera] | None, camera_list: dict[str, int] | None = None,
+             list_file: Path | None = None) -> tuple[list[Camera], dict]:
+    """One camera per image (shared objects where they are one camera) and how they were chosen:
+    the known cameras of ``camera_file`` by size or by ``camera_list``
+    (:func:`sfm.inputs.assign_known_cameras`), else from EXIF per image."""
     if camera_file is not None:
-        cam = known[min(known)]
-        for image, path in zip(images, paths):
-            check_camera_fits(cam, path, image.gray.shape[1], image.gray.shape[0], camera_file)
-        return [cam] * len(images), {"source": str(camera_file), "camera": cam.model, "refined": False}
+        cams = assign_known_cameras([(p, im.gray.shape[1], im.gray.shape[0]) for im, p in zip(images, paths)],
+                                    known, camera_file, camera_list, list_file)
+        used = sorted({c.camera_id for c in cams})
+        report = {"source": str(camera_file), "camera": cams[0].model, "refined": False}
+        if len(known) > 1 or camera_list is not None:
+            report.update(cameras={int(k): known[k].model for k in used},
+                          per_image={p.name: int(c.camera_id) for p, c in zip(paths, cams)},
+                          **({"camera_list": str(list_file)} if list_file is not None else {}))
+        return cams, report
     shared: dict[tuple, Camera] = {}
     cams, sources = [], {}
     for image, path in zip(images, paths):
@@ -444,7 +493,7 @@ def final_adjustment(block: Block, refine_intrinsics: bool, options: Reconstruct
 
 def reconstruct(images_dir: str | Path, out_dir: str | Path, camera_file: str | Path | None = None,
                 options: ReconstructOptions | None = None, executor: Executor | None = None,
-                scratch_dir: str | Path | None = None) -> ReconstructResult:
+                scratch_dir: str | Path | None = None, camera_list: str | Path | None = None) -> ReconstructResult:
     """Reconstruct the images of ``images_dir`` into ``out_dir`` (see the module docstring).
 
     ``scratch_dir``: where the scratch folder of the images and features goes (a fresh hidden
@@ -459,44 +508,74 @@ def reconstruct(images_dir: str | Path, out_dir: str | Path, camera_file: str | 
     images that cannot be read or oriented are listed in the report with the reason.
     """
     with blas_limit(1):
-        return _reconstruct(images_dir, out_dir, camera_file, options, executor, scratch_dir)
+        return _reconstruct(images_dir, out_dir, camera_file, options, executor, scratch_dir, camera_list)
 
 
 def _reconstruct(images_dir: str | Path, out_dir: str | Path, camera_file: str | Path | None,
                  options: ReconstructOptions | None, executor: Executor | None,
-                 scratch_dir: str | Path | None) -> ReconstructResult:
+                 scratch_dir: str | Path | None, camera_list: str | Path | None = None) -> ReconstructResult:
     options = ReconstructOptions() if options is None else options
     t_start = time.perf_counter()
     listing = list_images(images_dir)
     out = prepare_output_folder(out_dir)
     stored = executor is None  # the images and features go through a scratch store
+    # the memory the run needs, from the files' headers: fewer workers where it does not fit, an
+    # InputError (InsufficientMemoryError) naming the largest image where not even one does
+    memory = plan_memory(listing.images, options.workers, in_memory=not stored)
+    log.log(logging.WARNING if memory.lowered else logging.INFO, "%s", memory.message)
+    options = replace(options, workers=memory.workers)
     scratch_parent = _scratch_parent(scratch_dir) if stored and scratch_dir is not None else out
     camera_path = Path(camera_file) if camera_file is not None else None
     known = read_known_cameras(camera_path) if camera_path is not None else None  # fails early on a bad file
+    list_path = Path(camera_list) if camera_list is not None else None
+    if list_path is not None and known is None:
+        raise InputError(f"{list_path}: a camera list needs the cameras file it names (--camera)")
+    camera_list = read_camera_list(list_path, known) if list_path is not None else None
     report: dict = {"images_dir": str(listing.folder), "out_dir": str(out), "seed": options.seed,
-                    "workers": options.workers, "stages": {},
-                    "skipped_files": [p.name for p in listing.skipped]}
+                    "workers": options.workers, "stages": {}, "skipped_files": dict(listing.why),
+                    "memory": memory.report()}
     own_pool = executor is None and options.workers > 1
     pool = executor
-    scratch = None
+    scratch = scratch_lock = staging = None
+    out_lock = FolderLock.acquire(out / LOCK_NAME, "output folder")  # one run at a time in a folder
     try:
+        removed = remove_stale_temporaries(out)
+        removed += remove_stale_scratch(out) + (remove_stale_scratch(scratch_parent) if scratch_parent != out else [])
+        if removed:
+            report["removed_leftovers"] = removed
         if own_pool:  # forked before anything is loaded: the tasks name their data in the store
             pool, _ = _own_pool(options.workers)
         if stored:
-            scratch = Path(tempfile.mkdtemp(prefix=".sfm-scratch-", dir=scratch_parent))
+            scratch, scratch_lock = new_scratch(scratch_parent)
             report["scratch_dir"] = str(scratch_parent)
         with _Stage(report, "load") as st:
             if stored:
                 with _scratch_errors(scratch):
-                    images, paths, unreadable, entries = load_stored(listing.images, scratch, pool, options.progress)
+                    images, paths, unreadable, entries, prints, damaged = load_stored(
+                        listing.images, scratch, pool, options.progress, options.duplicates, options.features.top_size)
             else:
-                images, paths, unreadable = load_images(listing.images)
-            st.update(images=len(images), unreadable=unreadable)
+                images, paths, unreadable = load_images(listing.images, top_size=options.features.top_size)
+                prints = [fingerprint(p, im.gray, options.duplicates) for p, im in zip(paths, images)]
+                damaged = {p.name: why for p, im in zip(paths, images) if (why := _damage(im))}
+                entries = images
+            duplicates = find_duplicates([p.name for p in paths], prints, options.duplicates)
+            if duplicates:  # one image of each group goes on
+                keep = [k for k in range(len(images)) if k not in duplicates]
+                report["duplicates"] = {paths[k].name: entry for k, entry in sorted(duplicates.items())}
+                images, paths, entries = ([seq[k] for k in keep] for seq in (images, paths, entries))
+                damaged = {name: why for name, why in damaged.items() if name in {p.name for p in paths}}
+            for name, why in damaged.items():
+                log.warning("%s: damaged (%s); it is left out unless it still orients with the others", name, why)
+            st.update(images=len(images), unreadable=unreadable, duplicates=len(duplicates), damaged=damaged)
         if len(images) < 2:
-            raise InputError(f"{listing.folder}: {len(images)} readable image(s); at least 2 are needed"
-                             + (f" ({'; '.join(unreadable.values())})" if unreadable else ""))
+            raise InputError(f"{listing.folder}: {len(images)} readable image(s)"
+                             + (f" ({len(duplicates)} more duplicate(s) of them)" if duplicates else "")
+                             + "; at least 2 are needed"
+                             + (f" ({'; '.join(problems)})" if (problems := [*unreadable.values(), *(
+                                 f"{listing.folder / k}: {why}" for k, why in listing.why.items()
+                                 if Path(k).suffix.lower() in IMAGE_SUFFIXES)]) else ""))
         names = [p.name for p in paths]
-        cameras, cam_report = _cameras(images, paths, camera_path, known)
+        cameras, cam_report = _cameras(images, paths, camera_path, known, camera_list, list_path)
         report["intrinsics"] = cam_report
         with _Stage(report, "features") as st:
             refs: Sequence  # what a pair task names an image by
@@ -517,33 +596,50 @@ def _reconstruct(images_dir: str | Path, out_dir: str | Path, camera_file: str |
         images, paths, names, cameras, features, refs = ([seq[v] for v in ordering.order]
                                                          for seq in (images, paths, names, cameras, features, refs))
         n = len(images)
-        pairs = [(i, j) for i in range(n) for j in range(i + 1, min(i + options.neighbours, n - 1) + 1)]
-        if ordering.ring:
-            listed = set(pairs)
-            pairs += [p for p in ring_pairs(n, options.neighbours) if p not in listed]
+        done: dict[tuple, PairMatches] = {}  # the pairs matched so far, by names and intrinsics
 
-        def orient(cams: list[Camera]) -> dict:
-            """Pairs, orientation, densification and final adjustment with the intrinsics ``cams``."""
+        def orient(cams: list[Camera], sel: list[int]) -> dict:
+            """Pairs, orientation, densification and final adjustment of the images ``sel`` (positions
+            in the sequence, in its order) with the intrinsics ``cams`` (one per image of the sequence)."""
             t_run = time.perf_counter()
-            run: dict = {"stages": {}}
+            run: dict = {"stages": {}, "images": list(sel)}
+            m = len(sel)
+            pairs = [(i, j) for i in range(m) for j in range(i + 1, min(i + options.neighbours, m - 1) + 1)]
+            if ordering.ring and m == n:
+                listed = set(pairs)
+                pairs += [p for p in ring_pairs(m, options.neighbours) if p not in listed]
+            nm = [names[v] for v in sel]
+            cm = [cams[v] for v in sel]
+
+            def matched(tasks: list[tuple], keys: list[tuple], desc: str) -> list[PairMatches]:
+                todo = [k for k, key in enumerate(keys) if key not in done]
+                for k, m_ in zip(todo, _map(pool, _match_task, [tasks[k] for k in todo], desc, options.progress)):
+                    done[keys[k]] = m_
+                return [done[key] for key in keys]
+
+            def key(a: int, b: int, *extra) -> tuple:
+                return (nm[a], nm[b], id(cm[a]), id(cm[b]), *extra)
+
             with _Stage(run, "pairs") as st:
-                tasks = [(refs[i], refs[j], cams[i], cams[j], options.pairs, (options.seed, i, j)) for i, j in pairs]
-                results = _map(pool, _match_task, tasks, "pairs", options.progress)
+                tasks = [(refs[sel[i]], refs[sel[j]], cm[i], cm[j], options.pairs, (options.seed, i, j))
+                         for i, j in pairs]
+                results = matched(tasks, [key(i, j) for i, j in pairs], "pairs")
                 matches: dict[tuple[int, int], PairMatches] = dict(zip(pairs, results))
-                st["pairs"] = {f"{names[i]}|{names[j]}": _pair_entry(m, decision=m.two_view.decision if m.two_view else None,
-                                                                     gric=m.two_view.gric if m.two_view else None)
-                               for (i, j), m in matches.items()}
-                backward = (reverse_pairs(matches, n, options.reverse_below, options.sequence.triplet,
+                st["pairs"] = {f"{nm[i]}|{nm[j]}": _pair_entry(pm, decision=pm.two_view.decision if pm.two_view else None,
+                                                               gric=pm.two_view.gric if pm.two_view else None)
+                               for (i, j), pm in matches.items()}
+                backward = (reverse_pairs(matches, m, options.reverse_below, options.sequence.triplet,
                                           options.reverse_margin) if options.reverse_below > 0 else [])
-                tasks = [(refs[j], refs[i], cams[j], cams[i], options.pairs, (options.seed, j, i),
+                tasks = [(refs[sel[j]], refs[sel[i]], cm[j], cm[i], options.pairs, (options.seed, j, i),
                           PairSeed.reversed(matches[(i, j)])) for i, j in backward]
                 t0 = time.perf_counter()
-                reverse = dict(zip(backward, _map(pool, _match_task, tasks, "reverse pairs", options.progress)))
-                st["reverse"] = {f"{names[j]}|{names[i]}": _pair_entry(m, forward=len(matches[(i, j)]))
-                                 for (i, j), m in reverse.items()}
+                reverse = dict(zip(backward, matched(tasks, [key(j, i, "reverse") for i, j in backward],
+                                                     "reverse pairs")))
+                st["reverse"] = {f"{nm[j]}|{nm[i]}": _pair_entry(pm, forward=len(matches[(i, j)]))
+                                 for (i, j), pm in reverse.items()}
                 st["seconds_reverse"] = round(time.perf_counter() - t0, 3)
             with _Stage(run, "orientation") as st:
-                sequence_matches = from_pair_matches(matches, cams, reverse=reverse)
+                sequence_matches = from_pair_matches(matches, cm, reverse=reverse)
                 sequence = orient_sequence(sequence_matches, options.sequence, pool)
                 st.update(sequence.report)
             with _Stage(run, "densify") as st:
@@ -552,31 +648,43 @@ def _reconstruct(images_dir: str | Path, out_dir: str | Path, camera_file: str |
                 for block in sorted(sequence.blocks, key=lambda b: -b.n_images):
                     dense, rep = densify_block(block, sequence_matches, options.densify)
                     blocks.append(dense)
-                    st["models"].append({"images": [names[int(v)] for v in block.images], **rep})
+                    st["models"].append({"images": [nm[int(v)] for v in block.images], **rep})
             with _Stage(run, "final_adjustment") as st:
                 finals = []
                 for block in blocks:
                     problem, rep = final_adjustment(block, cam_report["refined"], options)
-                    colors = point_colors(problem, [images[int(v)].color for v in block.images])
+                    colors = point_colors(problem, [images[sel[int(v)]].color for v in block.images])
                     finals.append((block, problem, colors, rep))
-                st["models"] = [{"images": [names[int(v)] for v in b.images], **r} for b, _, _, r in finals]
+                st["models"] = [{"images": [nm[int(v)] for v in b.images], **r} for b, _, _, r in finals]
             oriented = {int(v) for b, _, _, _ in finals for v in b.images}
+            # the blocks name the images by their position in ``sel``: from here on, by the sequence's
+            if sel != list(range(n)):
+                to_seq = np.asarray(sel, dtype=np.int64)
+                finals = [(replace(b, images=to_seq[b.images], obs_image=to_seq[b.obs_image]), p, c, r)
+                          for b, p, c, r in finals]
             run["finals"] = finals
-            run["not_oriented"] = {names[v]: _why_not(v, sequence.report, matches, names) for v in range(n)
+            run["not_oriented"] = {nm[v]: _why_not(v, sequence.report, matches, nm) for v in range(m)
                                    if v not in oriented}
             run["seconds"] = round(time.perf_counter() - t_run, 3)
             return run
 
-        run = orient(cameras)
+        everything = list(range(n))
+        run = orient(cameras, everything)
+        bad = [v for v in everything if names[v] in damaged]
+        if bad:
+            run = _without_damaged(run, bad, names, damaged, lambda: orient(cameras, [v for v in everything
+                                                                                      if v not in bad]), report)
+        sel = run["images"]
         refined = _refined_cameras(cameras, run["finals"]) if cam_report["refined"] else {}
-        if options.second_pass and (run["not_oriented"] or len(run["finals"]) > 1) and any(
+        left_out = [name for name in run["not_oriented"] if name in {names[v] for v in sel}]
+        if options.second_pass and (left_out or len(run["finals"]) > 1) and any(
                 abs(new.focal[0] / old.focal[0] - 1.0) > options.second_pass_min_change for old, new in refined.values()):
             # the first pass's intrinsics were a guess, and it left images out: again with its refined ones
             first = run
             log.info("second pass with the refined intrinsics of the largest model (first pass: models %s, %d not oriented)",
                      [len(b.images) for b, _, _, _ in first["finals"]], len(first["not_oriented"]))
             swap = {id(old): new for old, new in refined.values()}
-            run = orient([swap.get(id(c), c) for c in cameras])
+            run = orient([swap.get(id(c), c) for c in cameras], sel)
             kept = "second" if _coverage(run) >= _coverage(first) else "first"
             report["second_pass"] = {
                 "why": "intrinsics not given; the first pass left images out or split the sequence",
@@ -588,23 +696,34 @@ def _reconstruct(images_dir: str | Path, out_dir: str | Path, camera_file: str |
                 "kept": kept, "stages_not_kept": (run if kept == "first" else first)["stages"]}
             if kept == "first":
                 run = first
+        for name, e in report.get("damaged", {}).items():
+            if "left_out" in e:
+                run["not_oriented"].setdefault(name, f"damaged ({e['why']}): {e['left_out']}")
         report["stages"].update(run["stages"])
         finals = run["finals"]
         report["not_oriented"] = run["not_oriented"]
         report["unreadable"] = unreadable
         with _Stage(report, "outputs") as st:
-            files = _write_outputs(out, finals, names, report)
+            staging = new_staging(out)  # the outputs replace an earlier run's as one set
+            files = _write_outputs(staging, out, finals, names)
             st["files"] = files
         report["seconds"] = round(time.perf_counter() - t_start, 3)
-        write_report(out / "report.json", report)
+        write_report(staging / "report.json", report)
         files["report"] = str(out / "report.json")
+        publish(staging, out)
+        staging = None
         return ReconstructResult([b for b, _, _, _ in finals], names, report, files)
     finally:
         if own_pool and pool is not None:
-            pool.shutdown()
+            end_pool(pool)  # terminated at once when an exception (Ctrl-C, SIGTERM, an error) ends the run
         if scratch is not None:
             forget(scratch)
             shutil.rmtree(scratch, ignore_errors=True)
+        if scratch_lock is not None:
+            scratch_lock.release()
+        if staging is not None:
+            shutil.rmtree(staging, ignore_errors=True)
+        out_lock.release()
 
 
 def _refined_cameras(cameras: Sequence[Camera], finals: list) -> dict[int, tuple[Camera, Camera]]:
@@ -622,19 +741,56 @@ def _refined_cameras(cameras: Sequence[Camera], finals: list) -> dict[int, tuple
     return out
 
 
-def _coverage(run: dict) -> tuple[int, int]:
-    """How well a pass did: images in its largest model, then images oriented in all."""
-    sizes = [len(b.images) for b, _, _, _ in run["finals"]]
-    return (max(sizes, default=0), len({int(v) for b, _, _, _ in run["finals"] for v in b.images}))
+def _without_damaged(run: dict, bad: list[int], names: list[str], damaged: dict[str, str],
+                     again: Callable[[], dict], report: dict) -> dict:
+    """The pass to keep when images ``bad`` (positions in the sequence) are damaged: ``run`` (with
+    them) where it orients every image in a single model, else the pass without them (``again()``)
+    where that orients more of the other images (or as many, and ``run`` left a damaged one out). ``report["damaged"]`` says for each
+    image why it is damaged and whether it was kept."""
+    def models(r: dict) -> list[list[str]]:
+        return [[names[int(v)] for v in b.images] for b, _, _, _ in r["finals"]]
+
+    entry = {names[v]: {"why": damaged[names[v]]} for v in bad}
+    report["damaged"] = entry
+    oriented = {int(v) for b, _, _, _ in run["finals"] for v in b.images}
+    if len(run["finals"]) == 1 and not run["not_oriented"]:
+        for e in entry.values():
+            e["kept"] = True
+        return run
+    log.info("damaged images %s: oriented again without them (with them: models %s)",
+             [names[v] for v in bad], [len(m) for m in models(run)])
+    other = again()
+    ours, theirs = _coverage(run, leave_out=set(bad)), _coverage(other)
+    all_in = all(v in oriented for v in bad)  # then the pass with them is kept unless the other does better
+    kept = other if theirs > ours or (theirs == ours and not all_in) else run
+    for v in bad:
+        e = entry[names[v]]
+        e["kept"] = kept is run and v in oriented
+        if kept is other:
+            e["left_out"] = ("it does not orient with the others: " + run["not_oriented"][names[v]]
+                             if v not in oriented else "the others orient better without it")
+            other["not_oriented"][names[v]] = f"damaged ({e['why']}): {e['left_out']}"
+    report["damaged_passes"] = {"with": {"models": models(run), "seconds": run["seconds"]},
+                                "without": {"models": models(other), "seconds": other["seconds"]},
+                                "kept": "with" if kept is run else "without"}
+    return kept
+
+
+def _coverage(run: dict, leave_out: set[int] = frozenset()) -> tuple[int, int]:
+    """How well a pass did: images in its largest model, then images oriented in all (not counting
+    the images ``leave_out``)."""
+    sizes = [len(set(map(int, b.images)) - leave_out) for b, _, _, _ in run["finals"]]
+    return (max(sizes, default=0), len({int(v) for b, _, _, _ in run["finals"] for v in b.images} - leave_out))
 
 
 @contextlib.contextmanager
 def _scratch_errors(folder: Path):
-    """A file of the scratch store that cannot be written (a full disk) as an :class:`InputError`."""
+    """A file of the scratch store that cannot be written (a full disk) as an :class:`InputError`
+    naming the folder the scratch folder was made in (``folder.parent``: OUT_DIR or ``--scratch``)."""
     try:
         yield
     except OSError as exc:
-        raise InputError(f"{folder}: cannot write the scratch files of the images "
+        raise InputError(f"{folder.parent}: cannot write the scratch files of the images "
                          f"({exc.strerror or exc}); free some space or choose another folder (--scratch)") from None
 
 
@@ -655,15 +811,17 @@ def _why_not(v: int, seq_report: dict, matches: dict, names: list[str]) -> str:
     return "; ".join(reasons) or "not linked to any model"
 
 
-def _write_outputs(out: Path, finals: list, names: list[str], report: dict) -> dict:
+def _write_outputs(folder: Path, out: Path, finals: list, names: list[str]) -> dict:
+    """The models (``sparse/<k>``) and the point cloud written into ``folder``; the files named as
+    they will be in ``out``."""
     files: dict = {"models": []}
-    with atomic_path(out / "sparse", directory=True) as sparse:
+    with atomic_path(folder / "sparse", directory=True) as sparse:
         for k, (block, problem, colors, _) in enumerate(finals):
             write_colmap_model(sparse / str(k), problem, [names[int(v)] for v in block.images], colors)
             files["models"].append(str(out / "sparse" / str(k)))
     if finals:
         pts = np.vstack([p.points for _, p, _, _ in finals])
         cols = np.vstack([c for _, _, c, _ in finals])
-        write_ply(out / "points.ply", pts, cols)
+        write_ply(folder / "points.ply", pts, cols)
         files["ply"] = str(out / "points.ply")
     return files

@@ -57,7 +57,7 @@ def case(tmp_path_factory):
     images = root / "images"
     images.mkdir()
     for n in names:
-        (images / n).write_bytes(b"")  # only the names are used when both models are given
+        (images / n).write_bytes(b"x")  # only the names are used when both models are given
     write_cameras_txt(root / "cameras.txt", {1: scene.camera})
     gt = to_colmap_model(problem_from_scene(scene), names)
     gt.delete_all_points2D_and_points3D()
@@ -231,7 +231,7 @@ def test_colmap_failing_and_our_run_failing(tmp_path, capsys):
     images = tmp_path / "blank"
     images.mkdir()
     for i in range(3):
-        cv2.imwrite(str(images / f"{i:03d}.png"), np.full((64, 80), 128, np.uint8))
+        cv2.imwrite(str(images / f"{i:03d}.png"), np.full((64, 80), 120 + 4 * i, np.uint8))  # no duplicates
     assert main(["compare", str(images), "-o", str(tmp_path / "out"), "-q"]) == 1
     data = json.loads((tmp_path / "out" / "comparison.json").read_text())
     assert any(m.startswith("COLMAP: no model: incremental mapping returned no model") and "0 SIFT features" in m
@@ -254,6 +254,10 @@ def test_truly_bad_input_exits_2(case, tmp_path, capsys):
     assert main(["compare", str(tmp_path / "img"), "-o", str(tmp_path / "out"),
                  "--camera", str(case["root"] / "cameras.txt")]) == 2
     assert "is for 1024x768 images, but a.png is 40x30" in capsys.readouterr().err
+    two = tmp_path / "two.txt"
+    two.write_text("1 PINHOLE 40 30 50 50 20 15\n2 PINHOLE 40 30 60 60 20 15\n")
+    assert main(["compare", str(tmp_path / "img"), "-o", str(tmp_path / "out"), "--camera", str(two)]) == 2
+    assert "two.txt: 2 cameras; sfm compare takes one camera" in capsys.readouterr().err
     assert main(["compare", str(tmp_path / "img"), "-o", str(tmp_path / "out"), "--workers", "0"]) == 2
     assert "option workers: must be >= 1" in capsys.readouterr().err
 

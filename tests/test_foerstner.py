@@ -299,10 +299,14 @@ def test_quarter_turn_is_exactly_equivariant(texture):
     degrees, 6e-5 relative in the covariance); the float64 implementation met 1e-6 here."""
     p1, p2, t, inside, j, d = repeatability(texture, 90.0, 1.0, 0.0, 0)
     assert inside.sum() > 300
-    assert d.max() < 1e-4
-    np.testing.assert_allclose(angle_diff_deg(p2.orientation[j], p1.orientation[inside] + np.pi / 2), 0.0, atol=2e-3)
+    # the turned image is filtered along the other axes (other float32 sums): a maximum at one of the
+    # thresholds may go either way by rounding; none does here
+    same = d < 1e-4
+    assert same.sum() >= inside.sum() - 2
+    j, k = j[same], np.flatnonzero(inside)[same]
+    np.testing.assert_allclose(angle_diff_deg(p2.orientation[j], p1.orientation[k] + np.pi / 2), 0.0, atol=2e-3)
     rot = t[:2, :2]
-    np.testing.assert_allclose(p2.cov[j], rot @ p1.cov[inside] @ rot.T, rtol=1e-3, atol=1e-16)
+    np.testing.assert_allclose(p2.cov[j], rot @ p1.cov[k] @ rot.T, rtol=1e-3, atol=1e-16)
 
 
 def test_repeatability_and_orientation_under_rotation(texture):
@@ -606,9 +610,13 @@ def test_fast_path_equals_a_float64_reference(texture, level):
     sigma = 2.0 * GREY
     fast = detect(image, options, noise_sigma=sigma, noise_kernel=kernel)
     ref = reference_detect(image, options, sigma, kernel)
-    assert len(fast) == len(ref["xy"]) > (150 if level == 0 else 40)
+    # two code paths (float32 against float64): a maximum at one of the thresholds (q_min, w_min, the
+    # NMS, max_shift, the duplicate distance) may go either way, by rounding; none does here
+    assert abs(len(fast) - len(ref["xy"])) <= 2 and len(fast) > (150 if level == 0 else 40)
     j, d = nearest(ref["xy"], fast.xy)
-    np.testing.assert_array_equal(np.sort(j), np.arange(len(fast)))  # one to one
+    same = d < 1e-3  # the same point (distinct points are DUPLICATE_DISTANCE apart at least)
+    assert same.sum() >= len(ref["xy"]) - 2 and len(np.unique(j[same])) == same.sum()  # one to one
+    j, d, ref = j[same], d[same], {k: v[same] for k, v in ref.items()}
     assert d.max() < 2e-5 and np.median(d) < 2e-6
     scale = np.abs(ref["cov"]).max(axis=(1, 2))[:, None, None]
     assert (np.abs(fast.cov[j] - ref["cov"]) / scale).max() < 5e-5
@@ -669,11 +677,50 @@ def test_patch_gathers_are_the_padded_gradients(texture):
     assert (ref_x == 0.0).mean() > 0.01
 
 
+def _system_rounding_bounds(gx, gy, offset, half, sigma_i):
+    """How far :func:`_system` and :func:`_system_columns` may differ on the patch columns ``gx``, ``gy``
+    ``(P^2, N)``: bounds on ``N`` (N, 2, 2), ``F`` (N, 2) and ``A`` (N, 2, 2).
+
+    Both take the moments ``m = sum_k W_k P_k b_k`` (``P^2`` terms: ``P`` the gradient products, ``b`` the
+    monomials ``1, ox, oy, ox^2, ox oy, oy^2``) from BLAS products with other operand layouts, which may
+    sum in another order or with another kernel (in float32 they differed by 1.5e-5, 5.6e-6 relative, on
+    another machine). Each is within ``gamma_K sum_k |W_k P_k b_k|`` of the exact sum, ``gamma_K = K u /
+    (1 - K u)`` for the unit roundoff ``u`` of the dtype (Higham, Accuracy and Stability of Numerical
+    Algorithms, 2nd ed., sec. 3.1), so the two differ by at most twice that; ``K = P^2 + 8`` also covers
+    the rounding of the products ``W_k P_k`` and of the float64 shift to moments about the estimate,
+    whose linear combinations carry the bounds with the absolute values of their coefficients.
+    """
+    u = np.finfo(gx.dtype).eps / 2.0
+    k = gx.shape[0] + 8
+    gamma = k * u / (1.0 - k * u)
+    g = np.abs(np.stack([gx * gx, gx * gy, gy * gy]).astype(np.float64))  # (3, P^2, N)
+    w = np.abs(foerstner._weights_columns(offset, half, sigma_i))  # (P^2, N)
+    e = 2.0 * gamma * np.einsum("pkn,kn,kb->pnb", g, w, np.abs(foerstner._moment_basis(half)))  # (3, N, 6)
+    dx, dy = np.abs(offset[:, 0]), np.abs(offset[:, 1])
+    e0, ex, ey = e[..., 0], e[..., 1], e[..., 2]
+    s10, s01 = ex + dx * e0, ey + dy * e0
+    s20 = e[..., 3] + 2.0 * dx * ex + dx * dx * e0
+    s11 = e[..., 4] + dx * ey + dy * ex + dx * dy * e0
+    s02 = e[..., 5] + 2.0 * dy * ey + dy * dy * e0
+    xx, xy, yy = 0, 1, 2
+    bound_n = np.stack([np.stack([e0[xx], e0[xy]], -1), np.stack([e0[xy], e0[yy]], -1)], -2)
+    bound_f = np.stack([s10[xx] + s01[xy], s10[xy] + s01[yy]], -1)
+    dw = np.stack([np.stack([s20[xx] + s11[xy], s11[xx] + s02[xy]], -1),
+                   np.stack([s20[xy] + s11[yy], s11[xy] + s02[yy]], -1)], -2)
+    return bound_n, bound_f, bound_n + dw / sigma_i**2
+
+
+def _assert_within(actual, expected, bound, name):
+    assert actual.shape == expected.shape == bound.shape, name
+    excess = (np.abs(actual - expected) / bound).max()
+    assert excess <= 1.0, f"{name}: differs by {excess:.3g} times its rounding bound"
+
+
 @pytest.mark.parametrize("dtype", [np.float32, np.float64])
 def test_window_weights_and_batched_system(dtype):
     """The weights are the truncated Gaussian of the module docstring; the batched (points last) system
-    is :func:`_system` (to the last bit in float32, within 1e-13 in float64), for both the fixed-point
-    and the Newton matrix."""
+    is :func:`_system` within the rounding of their sums (:func:`_system_rounding_bounds`), for both
+    the fixed-point and the Newton matrix."""
     rng = np.random.default_rng(14)
     n, half, sigma_i = 257, 6, 2.0
     offset = rng.uniform(-0.99, 0.99, (n, 2))
@@ -690,13 +737,17 @@ def test_window_weights_and_batched_system(dtype):
     nmat, f, a = foerstner._system(foerstner._products(gx.T.reshape(n, 13, 13), gy.T.reshape(n, 13, 13)), offset, half, sigma_i)
     fixed, f1 = foerstner._system_columns(gx, gy, offset, half, sigma_i, False)
     newton, f2 = foerstner._system_columns(gx, gy, offset, half, sigma_i, True)
-    # float32: the same BLAS products, so the same bits; float64: BLAS may split the sums otherwise
-    same = np.testing.assert_array_equal if dtype == np.float32 else lambda u, v: np.testing.assert_allclose(u, v, rtol=1e-13)
-    same(fixed.transpose(2, 0, 1), nmat)
-    same(newton.transpose(2, 0, 1), a)
-    same(f1.T, f)
-    same(f2.T, f)
+    # two BLAS products (other operand layouts): the same values within the rounding of their sums
+    # (with the float32 sums correctly rounded instead of BLAS's: at most 3 % of the bounds)
+    bound_n, bound_f, bound_a = _system_rounding_bounds(gx, gy, offset, half, sigma_i)
+    assert (bound_n < 1e-4 * np.abs(nmat).max()).all()  # float32: 2e-5 of the sums of |terms|
+    _assert_within(fixed.transpose(2, 0, 1), nmat, bound_n, "N")
+    _assert_within(newton.transpose(2, 0, 1), a, bound_a, "A")
+    _assert_within(f1.T, f, bound_f, "F (fixed point)")
+    _assert_within(f2.T, f, bound_f, "F (Newton)")
+    np.testing.assert_array_equal(f1, f2)  # the same code on the same values
     assert np.abs(a - nmat).max() > 1e-3 * np.abs(nmat).max()  # the Newton matrix is another one
+    # the same elementwise float64 operations in the same order (no sums, no BLAS): the same bits
     x, regular = foerstner._solve2_columns(newton, f2)
     y, regular2 = foerstner._solve2(newton.transpose(2, 0, 1), f2.T)
     np.testing.assert_array_equal(x, y)
@@ -717,6 +768,8 @@ def test_w_map_in_bands_equals_the_formula():
     for dtype in (np.float64, np.float32):
         w = foerstner._w_map(*(a.astype(dtype) for a in (nxx, nxy, nyy)))
         assert w.dtype == dtype
+        # float64: the formula's elementwise operations in the same order (no sums), each correctly
+        # rounded, so the same bits on any IEEE machine; float32: rounded inputs, 1e-4 relative
         np.testing.assert_allclose(w, ref, rtol=0 if dtype == np.float64 else 1e-4, atol=1e-6 if dtype == np.float32 else 0)
     assert (ref[:5, :7] == 0).all() and ref.min() >= 0.0 and ref.max() > 1.0
 
@@ -758,8 +811,15 @@ def test_refinement_is_per_point_and_independent_of_the_batch(texture):
     pixels = np.stack([cols, rows], -1)
     a_center, a_ok = foerstner._refine(grads, pixels[:512], options)
     b_center, b_ok = foerstner._refine(grads, pixels[:601], options)
-    np.testing.assert_array_equal(a_ok, b_ok[:512])
-    np.testing.assert_array_equal(a_center[a_ok], b_center[:512][a_ok])
+    # Each point's arithmetic is the same in both batches, but its BLAS products have other shapes (and
+    # the settled points are compacted away, so the batches differ at every iteration): BLAS may pick
+    # another kernel, which sums in another order. The float32 iterations then differ by their rounding,
+    # and both are polished to the same float64 root (steps below 1e-5 px leave errors of the order of
+    # their square). Measured with the float32 products correctly rounded instead (another summation):
+    # 7e-11 px at most, and no point's convergence changed among 4000.
+    assert (a_ok != b_ok[:512]).sum() <= 2  # a point at a convergence limit may flip
+    both = a_ok & b_ok[:512]
+    np.testing.assert_allclose(a_center[both], b_center[:512][both], rtol=0, atol=1e-8)
     assert 0.3 < a_ok.mean() < 0.95
 
 

@@ -21,6 +21,7 @@ coefficients ``(k1, k2, p1, p2)`` it has, the others are zero.
 from __future__ import annotations
 
 import os
+import re
 from dataclasses import dataclass, field
 from numbers import Integral
 from pathlib import Path
@@ -492,32 +493,62 @@ class Camera:
 _CAMERAS_HEADER = "# Camera list with one line of data per camera:\n#   CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]\n"
 
 
+#: Largest camera id in ``cameras.txt``: COLMAP's ids are 32-bit, and 2**32 - 1 means "invalid".
+CAMERA_ID_MAX = 2**32 - 2
+#: Largest image width and height in ``cameras.txt``.
+CAMERA_SIZE_MAX = 2**31 - 1
+_INT_TEXT = re.compile(r"[+-]?[0-9]+")
+_FLOAT_TEXT = re.compile(r"[+-]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?")
+_NONFINITE_TEXT = re.compile(r"[+-]?(?:nan|inf|infinity)", re.IGNORECASE)
+_UTF8_BOM = b"\xef\xbb\xbf"
+
+
+def _shown(text: str) -> str:
+    """``repr`` of a field for a message, shortened."""
+    return repr(text) if len(text) <= 40 else repr(text[:40]) + "..."
+
+
+def _parse_int(what: str, text: str, lo: int, hi: int) -> int:
+    if not _INT_TEXT.fullmatch(text):
+        raise ValueError(f"{what} is not an integer: {_shown(text)}")
+    value = int(text) if len(text) <= 30 else None
+    if value is None or not lo <= value <= hi:
+        raise ValueError(f"{what} {text if len(text) <= 30 else _shown(text)} is out of range ({lo} to {hi})")
+    return value
+
+
+def _parse_float(name: str, text: str) -> float:
+    if _NONFINITE_TEXT.fullmatch(text):
+        raise ValueError(f"params must be finite: {name} is {_shown(text)}")
+    if not _FLOAT_TEXT.fullmatch(text):
+        raise ValueError(f"param {name} is not a number: {_shown(text)}")
+    value = float(text)
+    if not np.isfinite(value):
+        raise ValueError(f"params must be finite: {name} is {_shown(text)}, beyond the float64 range")
+    return value
+
+
 def _parse_camera_line(line: str) -> Camera:
-    """One data line ``ID MODEL W H params...`` of ``cameras.txt`` (COLMAP pixels) -> Camera."""
+    """One data line ``ID MODEL W H params...`` of ``cameras.txt`` (COLMAP pixels) -> Camera.
+
+    Integers are ASCII digits with an optional sign; parameters ASCII decimal numbers (``500``,
+    ``-0.5``, ``2.7e3``), finite; ids from 0 to :data:`CAMERA_ID_MAX`, sizes from 1 to
+    :data:`CAMERA_SIZE_MAX`; anything else raises ``ValueError`` saying which field is wrong.
+    """
     tokens = line.split()
     if len(tokens) < 4:
         raise ValueError(f"expected 'CAMERA_ID MODEL WIDTH HEIGHT PARAMS...', got {len(tokens)} field(s)")
     id_text, model, w_text, h_text, *param_texts = tokens
     if model not in CAMERA_MODELS:
-        raise ValueError(f"unknown model {model!r}; known models: {', '.join(CAMERA_MODELS)}")
+        raise ValueError(f"unknown model {_shown(model)}; known models: {', '.join(CAMERA_MODELS)}")
     names = CAMERA_MODELS[model]
     if len(param_texts) != len(names):
         raise ValueError(f"model {model} needs {len(names)} params ({', '.join(names)}), got {len(param_texts)}")
-    ints = []
-    for what, text in (("CAMERA_ID", id_text), ("WIDTH", w_text), ("HEIGHT", h_text)):
-        try:
-            ints.append(int(text))
-        except ValueError:
-            raise ValueError(f"{what} is not an integer: {text!r}") from None
-    params = []
-    for name, text in zip(names, param_texts):
-        try:
-            params.append(float(text))
-        except ValueError:
-            raise ValueError(f"param {name} is not a number: {text!r}") from None
-    params = np.array(params)
+    camera_id = _parse_int("CAMERA_ID", id_text, 0, CAMERA_ID_MAX)
+    width = _parse_int("WIDTH", w_text, 1, CAMERA_SIZE_MAX)
+    height = _parse_int("HEIGHT", h_text, 1, CAMERA_SIZE_MAX)
+    params = np.array([_parse_float(name, text) for name, text in zip(names, param_texts)])
     params[list(_indices(model, ("cx", "cy")))] -= COLMAP_PIXEL_OFFSET
-    camera_id, width, height = ints
     return Camera(model, width, height, params, camera_id)
 
 
@@ -526,8 +557,9 @@ def read_cameras_txt(path: str | os.PathLike) -> dict[int, Camera]:
 
     Parameters
     ----------
-    path : file with one camera per line ``CAMERA_ID MODEL WIDTH HEIGHT PARAMS...``;
-        blank lines and lines starting with ``#`` are skipped
+    path : UTF-8 text (a byte-order mark at the start is skipped; lines end in LF, CRLF or CR)
+        with one camera per line ``CAMERA_ID MODEL WIDTH HEIGHT PARAMS...``; blank lines and
+        lines starting with ``#`` are skipped
 
     Returns
     -------
@@ -535,23 +567,36 @@ def read_cameras_txt(path: str | os.PathLike) -> dict[int, Camera]:
 
     Raises
     ------
+    OSError
+        if the file cannot be read.
     ValueError
-        naming the file and line on an unknown model, a wrong number of parameters, a
-        non-numeric value, an invalid camera or a repeated id; or if there is no camera.
+        naming the file and line (``path:line: problem``) on bytes that are not UTF-8, an unknown
+        model, a wrong number of parameters, a field that is not a number (or not finite, or out
+        of range), an invalid camera (focal length not positive) or a repeated id; naming the
+        file if there is no camera.
     """
+    with open(path, "rb") as fh:
+        data = fh.read()
+    if data.startswith(_UTF8_BOM):
+        data = data[len(_UTF8_BOM) :]
     cameras: dict[int, Camera] = {}
-    with open(path, encoding="utf-8") as fh:
-        for lineno, line in enumerate(fh, start=1):
-            text = line.strip()
-            if not text or text.startswith("#"):
-                continue
-            try:
-                cam = _parse_camera_line(text)
-            except ValueError as exc:
-                raise ValueError(f"{path}:{lineno}: {exc}") from None
-            if cam.camera_id in cameras:
-                raise ValueError(f"{path}:{lineno}: camera id {cam.camera_id} appears twice")
-            cameras[cam.camera_id] = cam
+    for lineno, raw in enumerate(data.splitlines(), start=1):
+        try:
+            line = raw.decode("utf-8")
+        except UnicodeDecodeError as exc:
+            raise ValueError(
+                f"{path}:{lineno}: not UTF-8 text (byte 0x{raw[exc.start]:02x} at column {exc.start + 1})"
+            ) from None
+        text = line.strip()
+        if not text or text.startswith("#"):
+            continue
+        try:
+            cam = _parse_camera_line(text)
+        except ValueError as exc:
+            raise ValueError(f"{path}:{lineno}: {exc}") from None
+        if cam.camera_id in cameras:
+            raise ValueError(f"{path}:{lineno}: camera id {cam.camera_id} appears twice")
+        cameras[cam.camera_id] = cam
     if not cameras:
         raise ValueError(f"{path}: no cameras in the file")
     return cameras
