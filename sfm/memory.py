@@ -32,7 +32,8 @@ A run's peak is the largest stage with ``min(workers, images)`` tasks at once, p
 the parent works itself) and :data:`PER_IMAGE_BYTES` per image for what the parent holds.
 
 Measured (``tools/peak_memory.py``; 2 cores, 24 GB, other jobs on the machine). An 8192 x 6144 JPEG
-(50.3 Mpixel): load and store 966 MB anonymous in a bare process (18.4 B/px above its 40 MB);
+(50.3 Mpixel): load and store 708 MB anonymous in a bare process (13.3 B/px above its 40 MB; 898 MB
+before the luma sum worked in bands);
 ``prepare_image`` on the stored image 620 MB anonymous, 1021 MB PSS with the mapped level 0 (1990 /
 2395 MB before its pyramid and Förstner operator worked in bands). ``sfm reconstruct`` of three
 9216 x 6144 JPEGs (56.6 Mpixel, with their camera): ``--workers 1`` 1081 MB anonymous, 2592 MB PSS
@@ -57,9 +58,10 @@ MB = 1 << 20
 GB = 1 << 30
 
 #: Anonymous bytes per pixel of loading an 8-bit image into the store: decoded samples 3, float64 grey 8,
-#: the float64 temporary of the luma sum 8 (measured 18.4 on 50.3 Mpixel, sampled every 0.05 s; 20 with the
+#: the colours 3 (the luma sum works in bands of rows: its temporaries are a band's; measured 13.3 on
+#: 50.3 Mpixel, 708 MB with the interpreter's 40 MB, against 17.1 before the bands; 15 with the
 #: compressed file's bytes and a margin).
-LOAD_BYTES_PER_PIXEL = 20.0
+LOAD_BYTES_PER_PIXEL = 15.0
 #: The same for 16-bit samples: decoded 6, grey 8 + 8, then the rounding of the colours to 8 bits in
 #: uint32 (two temporaries of 12).
 LOAD_BYTES_PER_PIXEL_16 = 40.0

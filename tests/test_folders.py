@@ -268,13 +268,20 @@ def odd_folder(tmp_path_factory):
     (folder / "notes.txt").write_text("x")
     cams = tmp / "cameras.txt"
     write_cameras_txt(cams, {1: _half_camera(1), 2: Camera.pinhole(700, 700, 399.5, 299.5, 800, 600, camera_id=2)})
+    locked = folder / "locked.jpg"
+    shutil.copy(folder / "bild 9 ä.jpg", locked)
+    locked.chmod(0)
     out = tmp / "out ü"
     for k in range(4):
         (out / "sparse" / str(k)).mkdir(parents=True)
     (out / "points.ply").write_text("an earlier run's points")
     (out / ".sfm-scratch-killed").mkdir()
     (out / ".sfm-scratch-killed" / ".sfm-lock").write_text("999999\n")
-    code = main(["reconstruct", str(folder), "-o", str(out), "--camera", str(cams), "--order", "name", "-q"])
+    with pytest.MonkeyPatch.context() as mp:
+        if os.geteuid() == 0:  # root reads anything: let the permission check see what a user would
+            real = os.access
+            mp.setattr(os, "access", lambda p, mode, **kw: False if str(p) == str(locked) else real(p, mode, **kw))
+        code = main(["reconstruct", str(folder), "-o", str(out), "--camera", str(cams), "--order", "name", "-q"])
     return code, out, json.loads((out / "report.json").read_text())
 
 
@@ -284,7 +291,7 @@ def test_odd_folder_orients_and_reports_everything(odd_folder):
     assert report["skipped_files"] == {
         "empty.jpg": "empty file (0 bytes)", "folder.jpg": "a folder, not an image file (sub-folders are not searched)",
         "gone.jpg": f"broken symbolic link (to {out.parent / 'Bilder mit Ümlaut' / 'nowhere.jpg'})",
-        "notes.txt": "not an image ending (.txt)"}
+        "locked.jpg": "cannot be read (permission denied)", "notes.txt": "not an image ending (.txt)"}
     assert list(report["unreadable"]) == ["text.jpg"] and "text.jpg" in report["unreadable"]["text.jpg"]
     assert report["duplicates"]["copy of bild 10.jpg"] == {"of": "bild 10.jpg", "why": "identical bytes"}
     still = report["duplicates"]["bild 12b.jpg"]
@@ -313,7 +320,7 @@ def test_odd_folder_orients_and_reports_everything(odd_folder):
     res = evaluate_reconstruction(rec, GT)
     assert res["registered"] == len(models[0]["images"]) and 1e-5 < res["pos_err_median"] < 0.05
     log = (out / "reconstruct.log").read_text(encoding="utf-8")
-    for name in ("gone.jpg", "empty.jpg", "text.jpg", "bild 11.jpg", "copy of bild 10.jpg", "bild 12b.jpg"):
+    for name in ("gone.jpg", "empty.jpg", "locked.jpg", "text.jpg", "bild 11.jpg", "copy of bild 10.jpg", "bild 12b.jpg"):
         assert name in log
 
 
