@@ -7,6 +7,12 @@ centres within 3 robust standard deviations, twice (:func:`align_centers`). The 
 taken from the cameras' rotations of those inliers (their chordal mean of ``R_ref^T R_model``),
 and scale and translation again from the centres: along a sequence the centres lie close to a
 line or a plane, which leaves the rotation about it weakly determined by the centres alone.
+
+Beside it, :func:`absolute_trajectory_error` gives the absolute trajectory error as the SLAM
+benchmarks define it (TUM RGB-D, KITTI odometry): the similarity from the camera centres alone,
+Umeyama's closed form in plain least squares over all common images (no outlier rejection), and
+the residual centre distances after it. It carries none of the reference's own rotation bias,
+which the camera-rotation alignment above spreads along a long, near-straight path.
 """
 
 from __future__ import annotations
@@ -144,23 +150,66 @@ def align_poses(model: dict[str, Rigid3], reference: dict[str, Rigid3],
     return sim, names, inliers
 
 
+#: Centres whose second singular value (of the centred model centres) is at most this fraction of
+#: the first lie on a line: the rotation about it is then undetermined (the residuals are not).
+COLLINEAR_RATIO = 1e-6
+
+
+def absolute_trajectory_error(src: np.ndarray, dst: np.ndarray) -> tuple[Similarity, np.ndarray, bool]:
+    """The SLAM benchmarks' absolute trajectory error of camera centres ``src`` (model) to ``dst`` (reference).
+
+    One least-squares similarity (:func:`umeyama`, with scale) over all the centres, no outlier
+    rejection. For centres on a line the rotation about it is arbitrary, but every rotation that
+    maps the line onto the fitted one gives the same residuals, so they are still well-defined.
+
+    Parameters
+    ----------
+    src, dst : (N, 3) centres, N >= 3
+
+    Returns
+    -------
+    similarity : Similarity ``ref_from_model``
+    errors : (N,) distances ``|s R src + t - dst|`` (reference units)
+    collinear : whether the model centres lie on a line (the rotation about it is undetermined)
+    """
+    src = as_points("src", src, 3, 3)
+    dst = as_points("dst", dst, 3, 3)
+    same_length(("src", "dst"), src, dst)
+    s, R, t = umeyama(src, dst)
+    sim = Similarity(float(s), R, t)
+    errors = np.linalg.norm(sim.apply(src) - dst, axis=1)
+    sv = np.linalg.svd(src - src.mean(axis=0), compute_uv=False)
+    collinear = bool(sv[1] <= COLLINEAR_RATIO * sv[0]) if sv[0] > 0 else True
+    return sim, errors, collinear
+
+
 def evaluate_poses(model: dict[str, Rigid3], reference: dict[str, Rigid3], rng=0) -> dict:
     """Errors of the camera poses ``model`` (name -> cam_from_world) against ``reference``.
 
     Returns a JSON-ready dict: common images, alignment, camera-centre errors (reference
-    units) and rotation errors (degrees) after the robust similarity alignment.
+    units) and rotation errors (degrees) after the robust similarity alignment, and ``ate``: the
+    absolute trajectory error (:func:`absolute_trajectory_error`, least squares on the centres of
+    all common images; ``ate_rmse``, ``ate_median``, ``ate_max`` in reference units, its ``scale``,
+    the number of ``images`` used and whether their centres are ``collinear``). ``per_image``
+    holds each image's ``pos_err``, ``rot_err_deg`` and ``ate_err``.
     """
     sim, names, inliers = align_poses(model, reference, rng)
     src = np.array([model[k].center for k in names])
     dst = np.array([reference[k].center for k in names])
     pos = np.linalg.norm(sim.apply(src) - dst, axis=1)
     rot = np.array([rotation_angle_deg(sim.transform_pose(model[k]).rotation, reference[k].rotation) for k in names])
+    ate_sim, ate, collinear = absolute_trajectory_error(src, dst)
     return {
         "common": len(names),
         "pos_err_median": float(np.median(pos)), "pos_err_max": float(pos.max()),
         "rot_err_median_deg": float(np.median(rot)), "rot_err_max_deg": float(rot.max()),
         "alignment": {"scale": sim.scale, "inliers": int(inliers.sum())},
-        "per_image": {k: {"pos_err": float(p), "rot_err_deg": float(r)} for k, p, r in zip(names, pos, rot)},
+        "ate": {"ate_rmse": float(np.sqrt(np.mean(ate ** 2))), "ate_median": float(np.median(ate)),
+                "ate_max": float(ate.max()), "scale": ate_sim.scale, "images": len(names), "collinear": collinear,
+                "method": "Umeyama similarity from the camera centres alone, least squares over all common images "
+                          "(no outlier rejection)"},
+        "per_image": {k: {"pos_err": float(p), "rot_err_deg": float(r), "ate_err": float(a)}
+                      for k, p, r, a in zip(names, pos, rot, ate)},
     }
 
 
