@@ -89,7 +89,10 @@ from sfm.memory import plan_memory
 from sfm.orientation import Block, SequenceOptions, TripletOptions, from_pair_matches, orient_sequence
 from sfm.orientation.block import blas_limit, block_problem
 from sfm.orientation.densify import DensifyOptions, densify_block
-from sfm.orientation.ordering import OrderOptions, check_mode, choose_order, ring_pairs
+from sfm.orientation.grow import GrowOptions, grow_model
+from sfm.orientation.resection import ResectionOptions, resect_image, with_pair_matches
+from sfm.orientation.ordering import (OrderOptions, check_mode, choose_order, overlap_features, pair_overlap,
+                                      ring_pairs, scoring_level)
 from sfm.orientation.triplets import mutual_nearest
 from sfm.processes import end_pool, worker_init
 from sfm.outputs import point_colors, write_colmap_model, write_ply, write_report
@@ -137,6 +140,9 @@ class ReconstructOptions:
         may take a pair for a planar scene); the pass that orients more images in its largest
         model (then in all) is kept, both are summarized in the report (``second_pass``)
     second_pass_min_change : see ``second_pass`` (0.02: 2 %)
+    grow : the largest model grown by resection of the images outside it, each matched with the
+        images of the model it overlaps most (:mod:`sfm.orientation.grow`)
+    resection : how such an image is resected (:mod:`sfm.orientation.resection`)
     duplicates : which images count as duplicates of another (identical bytes, or taken from the
         same place: :mod:`sfm.duplicates`); one of each group is kept, the others are listed in the
         report (``duplicates``)
@@ -162,6 +168,8 @@ class ReconstructOptions:
     second_pass: bool = True
     second_pass_min_change: float = 0.02
     duplicates: DuplicateOptions = field(default_factory=DuplicateOptions)
+    grow: GrowOptions = field(default_factory=GrowOptions)
+    resection: ResectionOptions = field(default_factory=ResectionOptions)
     progress: bool = True
 
     def __post_init__(self) -> None:
@@ -173,7 +181,8 @@ class ReconstructOptions:
         at_least("final_outlier_threshold", self.final_outlier_threshold, 0.0)
         check_mode(self.order)
         for name, kind in (("sequence", SequenceOptions), ("densify", DensifyOptions), ("ordering", OrderOptions),
-                           ("duplicates", DuplicateOptions)):
+                           ("duplicates", DuplicateOptions), ("grow", GrowOptions),
+                           ("resection", ResectionOptions)):
             if not isinstance(getattr(self, name), kind):
                 raise ValueError(f"{name}: expected {kind.__name__}, got {type(getattr(self, name)).__name__}")
         BundleOptions(loss=self.final_loss, loss_scale=self.final_loss_scale)
@@ -649,6 +658,30 @@ def _reconstruct(images_dir: str | Path, out_dir: str | Path, camera_file: str |
                     dense, rep = densify_block(block, sequence_matches, options.densify)
                     blocks.append(dense)
                     st["models"].append({"images": [nm[int(v)] for v in block.images], **rep})
+            grown: dict = {}
+            if options.grow.enabled and blocks and blocks[0].n_images < m:
+                with _Stage(run, "grow") as st:
+                    def match_grow(uv: list[tuple[int, int]]) -> list[PairMatches]:
+                        tasks = [(refs[sel[u]], refs[sel[v]], cm[u], cm[v], options.pairs, (options.seed, u, v))
+                                 for u, v in uv]
+                        return matched(tasks, [key(u, v) for u, v in uv], "grow pairs")
+
+                    seq_state = {"matches": sequence_matches}  # with the pairs of the images added so far
+
+                    def resect(block: Block, v: int, uv_pairs: list) -> tuple:
+                        extended = with_pair_matches(seq_state["matches"], v, uv_pairs)
+                        new, rep_ = resect_image(block, v, extended, cm, options.resection,
+                                                 np.random.default_rng([options.seed, 7, v]))
+                        if new is not None:
+                            seq_state["matches"] = extended
+                        return new, rep_
+
+                    blocks, grown = grow_model(blocks, m, _overlap_score(ordering, features, cameras, sel, options),
+                                               match_grow, resect, options.grow)
+                    st.update(added=[nm[v] for v in grown["added"]], images={
+                        nm[int(v)]: {**e, **{k: {nm[int(u)]: x for u, x in e[k].items()} for k in ("partners", "matches")
+                                             if k in e}} for v, e in grown["images"].items()},
+                        models=[len(b.images) for b in blocks], seconds_grow=grown["seconds"])
             with _Stage(run, "final_adjustment") as st:
                 finals = []
                 for block in blocks:
@@ -663,8 +696,10 @@ def _reconstruct(images_dir: str | Path, out_dir: str | Path, camera_file: str |
                 finals = [(replace(b, images=to_seq[b.images], obs_image=to_seq[b.obs_image]), p, c, r)
                           for b, p, c, r in finals]
             run["finals"] = finals
-            run["not_oriented"] = {nm[v]: _why_not(v, sequence.report, matches, nm) for v in range(m)
-                                   if v not in oriented}
+            run["not_oriented"] = {nm[v]: _why_not(v, sequence.report, matches, nm)
+                                   + (f"; grow: {grown['images'][str(v)]['reason']}"
+                                      if str(v) in grown.get("images", {}) and "reason" in grown["images"][str(v)] else "")
+                                   for v in range(m) if v not in oriented}
             run["seconds"] = round(time.perf_counter() - t_run, 3)
             return run
 
@@ -739,6 +774,31 @@ def _refined_cameras(cameras: Sequence[Camera], finals: list) -> dict[int, tuple
             cam = problem.cameras[int(problem.image_camera[k])]
             out[id(old)] = (old, Camera(cam.model, cam.width, cam.height, cam.params, old.camera_id))
     return out
+
+
+def _overlap_score(ordering, features: Sequence[ImageFeatures], cameras: Sequence[Camera], sel: Sequence[int],
+                   options: ReconstructOptions) -> Callable[[int, int], int]:
+    """``score(u, v)``: the coarse overlap of the images at positions ``u, v`` of ``sel`` (positions in
+    the sequence): the order stage's score where it scored every pair, else scored now
+    (:func:`sfm.orientation.ordering.pair_overlap`) and kept."""
+    if ordering.scores is not None:
+        table, order = ordering.scores.score, ordering.order
+        return lambda u, v: int(table[order[sel[u]], order[sel[v]]])
+    opt = replace(options.ordering, seed=options.seed)
+    level = scoring_level(features, opt.level_size)
+    feats: dict[int, object] = {}
+    cache: dict[tuple[int, int], int] = {}
+
+    def score(u: int, v: int) -> int:
+        a, b = sorted((sel[u], sel[v]))
+        if (a, b) not in cache:
+            for w in (a, b):
+                if w not in feats:
+                    feats[w] = overlap_features(features[w], cameras[w], level, opt)
+            cache[(a, b)] = pair_overlap(feats[a], feats[b], opt, np.random.default_rng([opt.seed, a, b])).score
+        return cache[(a, b)]
+
+    return score
 
 
 def _without_damaged(run: dict, bad: list[int], names: list[str], damaged: dict[str, str],

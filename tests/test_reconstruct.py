@@ -163,7 +163,9 @@ def test_camera_file_that_does_not_fit(tmp_path, capsys):
 
 
 def test_an_image_that_cannot_be_oriented_splits_the_sequence_and_is_listed(tmp_path):
-    """Six sample images at half size with a noise image in the middle: two models, the noise image listed."""
+    """Six sample images at half size with a noise image in the middle, in name order: the sequence
+    splits there, the largest model grows by resection of the other part's images (one model of
+    six), the noise image is listed with the reasons."""
     import cv2
 
     from sfm.geometry.camera import Camera, read_cameras_txt, write_cameras_txt
@@ -183,18 +185,24 @@ def test_an_image_that_cannot_be_oriented_splits_the_sequence_and_is_listed(tmp_
                  "--order", "name"]) == 0
     report = json.loads((out / "report.json").read_text())
     assert report["stages"]["order"]["chosen"] == "name" and report["stages"]["order"]["why"] == "requested"
+    # the sequence splits at the noise image into 0002-0004 and 0005-0007 ...
+    sequence = report["stages"]["orientation"]
+    failed = [m for m in sequence["models"] if not m["success"]]
+    assert len(failed) == 3 and all(m["reason"] for m in failed)  # the triplets that contain it, with the reason
+    # ... and the three images of the second part join the first by resection
+    grow = report["stages"]["grow"]
+    assert sorted(grow["added"]) == ["0005.jpg", "0006.jpg", "0007.jpg"]
+    for name in grow["added"]:
+        resection = grow["images"][name]["resection"]
+        assert resection["inliers"] >= 20 and 0.0 < resection["rms_px"] < 1.5
     models = report["stages"]["final_adjustment"]["models"]
-    assert [m["images"] for m in models] == [["0002.jpg", "0003.jpg", "0004.jpg"], ["0005.jpg", "0006.jpg", "0007.jpg"]]
-    assert sorted(p.name for p in (out / "sparse").iterdir()) == ["0", "1"]
+    assert [sorted(m["images"]) for m in models] == [names]
+    assert sorted(p.name for p in (out / "sparse").iterdir()) == ["0"]
     why = report["not_oriented"]["0004_noise.jpg"]
-    assert "pair 0004.jpg|0004_noise.jpg" in why and "triplet" in why
-    # the triplets that contain it fail with the reason, the sequence goes on
-    failed = [m for m in report["stages"]["orientation"]["models"] if not m["success"]]
-    assert len(failed) == 3 and all(m["reason"] for m in failed)
-    for k in (0, 1):
-        res = evaluate_reconstruction(pycolmap.Reconstruction(str(out / "sparse" / str(k))), GT)
-        assert res["registered"] == 3 and res["points3D"] > 100
-        assert 1e-5 < res["pos_err_median"] < 0.05
+    assert "pair 0004.jpg|0004_noise.jpg" in why and "triplet" in why and "grow:" in why
+    res = evaluate_reconstruction(pycolmap.Reconstruction(str(out / "sparse" / "0")), GT)
+    assert res["registered"] == 6 and res["points3D"] > 300
+    assert 1e-5 < res["pos_err_median"] < 0.05
 
     # ordered by overlap, the noise image (which overlaps nothing) goes to an end: one model of six
     out = tmp_path / "out_auto"
@@ -254,9 +262,23 @@ def test_without_intrinsics_a_second_pass_starts_from_the_refined_ones(tmp_path)
     """No cameras.txt and no EXIF focal length: the guess, 1.2 x 1024 px, is a third too long (the
     truth is 920 px) and the first pass leaves an image out; the second starts from the focal length
     the first refined and orients all four images."""
+    from sfm.orientation.grow import GrowOptions
+    from sfm.reconstruct import ReconstructOptions, reconstruct
+
     images = _images(tmp_path, ["0002.jpg", "0003.jpg", "0004.jpg", "0005.jpg"])
-    out = tmp_path / "out"
+    # by default the image left out is resected into the model, with the wrong focal length refined
+    # in the final adjustment: no second pass is needed
+    out = tmp_path / "grown"
     assert main(["reconstruct", str(images), "-o", str(out), "-q"]) == 0
+    report = json.loads((out / "report.json").read_text())
+    assert "second_pass" not in report and report["not_oriented"] == {} and len(report["stages"]["grow"]["added"]) == 1
+    rec = pycolmap.Reconstruction(str(out / "sparse" / "0"))
+    res = evaluate_reconstruction(rec, GT)
+    assert res["registered"] == 4 and 1e-4 < res["pos_err_median"] < 0.05
+    assert 890.0 < rec.cameras[1].params[0] < 950.0
+    # without the growing, the second pass
+    out = tmp_path / "out"
+    reconstruct(images, out, options=ReconstructOptions(grow=GrowOptions(enabled=False), progress=False))
     report = json.loads((out / "report.json").read_text())
     second = report["second_pass"]
     assert second["kept"] == "second" and second["second"]["not_oriented"] == []
