@@ -670,8 +670,12 @@ def _reconstruct(images_dir: str | Path, out_dir: str | Path, camera_file: str |
 
                     def resect(block: Block, v: int, uv_pairs: list) -> tuple:
                         extended = with_pair_matches(seq_state["matches"], v, uv_pairs)
-                        new, rep_ = resect_image(block, v, extended, cm, options.resection,
-                                                 np.random.default_rng([options.seed, 7, v]))
+                        try:
+                            new, rep_ = resect_image(block, v, extended, cm, options.resection,
+                                                     np.random.default_rng([options.seed, 7, v]))
+                        except (ValueError, np.linalg.LinAlgError) as exc:  # a degenerate geometry: this image only
+                            log.warning("grow: the resection of %s failed: %s", nm[v], exc)
+                            return None, {"success": False, "reason": f"the resection failed: {exc}"}
                         if new is not None:
                             seq_state["matches"] = extended
                         return new, rep_

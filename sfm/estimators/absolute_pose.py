@@ -283,6 +283,19 @@ def _polish_depths(L: np.ndarray, a: np.ndarray, c12: np.ndarray, c13: np.ndarra
 # ----------------------------------------------------------------------------- residuals and refinement
 
 
+def pose_from_model(model: np.ndarray) -> Rigid3 | None:
+    """The :class:`Rigid3` of a ``(3, 4)`` model ``[R | t]``, ``R`` projected onto the rotations
+    (the nearest by SVD: the products of a minimal solution drift from orthonormality by rounding
+    in near-degenerate configurations); None where it is not finite or not near a rotation."""
+    model = np.asarray(model, dtype=np.float64)
+    if model.shape != (3, 4) or not np.isfinite(model).all():
+        return None
+    U, sv, Vt = np.linalg.svd(model[:, :3])
+    if np.linalg.det(U @ Vt) < 0 or sv.min() < 0.5 or sv.max() > 2.0:
+        return None
+    return Rigid3(U @ Vt, model[:, 3])
+
+
 def retract_pose(pose: Rigid3, delta: np.ndarray) -> Rigid3:
     """``(exp([dw]x), dt) * pose`` for ``delta = (dw (3) radians, dt (3))``: the increment acts in
     the camera frame, ``x_cam <- exp([dw]x) x_cam + dt``."""
@@ -485,9 +498,8 @@ class AbsolutePoseEstimator:
         idx = self._spread(inliers, self.max_lo_points if max_points is None else max_points)
         if len(idx) < 4:
             return None
-        try:
-            pose = Rigid3(model[:, :3], model[:, 3])
-        except ValueError:
+        pose = pose_from_model(model)
+        if pose is None:
             return None
         res = refine_absolute_pose(pose, self.pixels[idx], self.points[idx], self.camera,
                                    max_iterations=max_iterations, tolerance=1e-8)
@@ -642,7 +654,9 @@ def estimate_absolute_pose(pixels: np.ndarray, points: np.ndarray, camera: Camer
     errors[idx] = np.sqrt(r2)
     mask = np.zeros(n, bool)
     mask[idx[inl]] = True
-    pose = Rigid3(model[:, :3], model[:, 3])
+    pose = pose_from_model(model)
+    if pose is None:
+        return fail("degenerate: the best model is not a rotation and a translation", None, mask, res.trials)
     k = int(mask.sum())
     if k < need:
         return fail(f"no consensus: the best pose has {k} inliers within {options.max_error_px} px, need {need}",
