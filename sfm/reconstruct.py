@@ -270,7 +270,7 @@ def _load_task(task: tuple) -> tuple[StoredImage, Fingerprint, str | None] | Ima
         image = _usable(load_image(path), top_size)
     except ImageError as exc:
         return exc
-    return store_image(folder, key, image), fingerprint(path, image.gray, duplicates), _damage(image)
+    return store_image(folder, key, image), fingerprint(path, image.gray, duplicates), image.damaged
 
 
 def _usable(image: Image, top_size: float) -> Image:
@@ -280,11 +280,6 @@ def _usable(image: Image, top_size: float) -> Image:
     except ValueError as exc:
         raise ImageError(f"{image.path}: too small to use ({exc})") from None
     return image
-
-
-def _damage(image: Image) -> str | None:
-    """Why the decoder found ``image`` damaged (it decoded, but its data is corrupt), else None."""
-    return image.damaged
 
 
 def _stored_features_task(task: tuple) -> StoredFeatures:
@@ -565,7 +560,7 @@ def _reconstruct(images_dir: str | Path, out_dir: str | Path, camera_file: str |
             else:
                 images, paths, unreadable = load_images(listing.images, top_size=options.features.top_size)
                 prints = [fingerprint(p, im.gray, options.duplicates) for p, im in zip(paths, images)]
-                damaged = {p.name: why for p, im in zip(paths, images) if (why := _damage(im))}
+                damaged = {p.name: im.damaged for p, im in zip(paths, images) if im.damaged}
                 entries = images
             duplicates = find_duplicates([p.name for p in paths], prints, options.duplicates)
             if duplicates:  # one image of each group goes on

@@ -41,8 +41,7 @@ STAGING_PREFIX = ".sfm-out-"
 #: run creates the lock file right after the folder.
 UNLOCKED_SCRATCH_AGE = 600.0
 #: Temporary names of :func:`sfm.io_utils.atomic_path` and of the staging, in an output folder.
-_TEMP_PATTERNS = (".sparse.*.tmp", ".sparse.old-*", ".points.tmp-*", ".report.tmp-*", STAGING_PREFIX + "*",
-                  ".*.tmp-*")
+_TEMP_PATTERNS = (".sparse.*.tmp", ".sparse.old-*", STAGING_PREFIX + "*", ".*.tmp-*")
 
 
 class FolderLock:

@@ -107,9 +107,9 @@ def grow_model(blocks: Sequence[Block], n_images: int, score: Callable[[int, int
         if not left:
             break
         inside = [int(u) for u in model.images]
-        best = {v: sorted(((score(u, v), u) for u in inside), key=lambda su: (-su[0], su[1])) for v in left}
+        best = {v: max(score(u, v) for u in inside) for v in left}  # best-connected first
         added = []
-        for v in sorted(left, key=lambda v: (-best[v][0][0], v)):
+        for v in sorted(left, key=lambda v: (-best[v], v)):
             inside = [int(u) for u in model.images]
             ranked = sorted(((score(u, v), u) for u in inside), key=lambda su: (-su[0], su[1]))
             partners = [u for s, u in ranked[: options.partners] if s >= options.min_score]
